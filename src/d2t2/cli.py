@@ -1,0 +1,130 @@
+"""The ``d2t2`` command line.
+
+Parsers are declared here (cheap to import, so ``--help`` is instant); each handler imports its
+module only when it runs. Expected errors (:class:`d2t2.errors.D2T2Error`) print one line on
+stderr and exit with code 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+from d2t2.errors import ConfigError, D2T2Error
+
+
+def parse_key_values(pairs: Sequence[str]) -> dict[str, str]:
+    """``["p=0.6", "map_name=8x8"]`` -> ``{"p": "0.6", "map_name": "8x8"}`` (values stay strings)."""
+    out: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"override {pair!r} is not key=value (example: p=0.6)")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def print_json_last(obj: object) -> None:
+    """Print one JSON object as the last line of stdout (what ``--json`` promises)."""
+    print(json.dumps(obj, sort_keys=True, default=str))
+
+
+# --- handlers -------------------------------------------------------------------------------
+
+
+def _data_info(args: argparse.Namespace) -> int:
+    from d2t2.data.info import describe, render_summary
+
+    summary = describe(args.source)
+    if args.json:
+        print_json_last(summary)
+    else:
+        render_summary(summary)
+    return 0
+
+
+def _data_make(args: argparse.Namespace) -> int:
+    from d2t2.collect import make_dataset
+
+    dataset_id = make_dataset(
+        args.recipe,
+        dataset_id=args.id,
+        seed=args.seed,
+        episodes=args.episodes,
+        overrides=parse_key_values(args.overrides),
+        force=args.force,
+    )
+    print(dataset_id)
+    return 0
+
+
+# --- parser ---------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="d2t2",
+        description=(
+            "Offline RL training service: D2T2 and its baselines (BC, DT, VDT, IQL) on "
+            "Minari datasets, tracked in MLflow, swept with Ray Tune."
+        ),
+    )
+    from d2t2 import __version__
+
+    parser.add_argument("--version", action="version", version=f"d2t2 {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands.required = True
+
+    data = commands.add_parser("data", help="inspect and make datasets")
+    data_commands = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
+    data_commands.required = True
+
+    info = data_commands.add_parser(
+        "info",
+        help="describe a dataset: episodes, steps, returns, lengths, spaces",
+        description="Describe a Minari dataset id or an .npz file of flat per-step arrays.",
+    )
+    info.add_argument("source", metavar="SOURCE", help="a Minari dataset id or a path to an .npz")
+    info.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    info.set_defaults(handler=_data_info)
+
+    make = data_commands.add_parser(
+        "make",
+        help="generate a local Minari dataset from a recipe",
+        description=(
+            "Generate a local Minari dataset from a recipe "
+            "(frozenlake, tailgate, pointmaze, gambling). Extra key=value pairs set recipe "
+            "parameters, e.g. `d2t2 data make frozenlake p=0.6`."
+        ),
+    )
+    make.add_argument("recipe", metavar="RECIPE", help="frozenlake | tailgate | pointmaze | gambling")
+    make.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="recipe parameters")
+    make.add_argument("--id", default=None, help="dataset id (default: derived from the recipe)")
+    make.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    make.add_argument("--episodes", type=int, default=None, help="number of episodes")
+    make.add_argument(
+        "--force", action="store_true", help="replace an existing local dataset of that id"
+    )
+    make.set_defaults(handler=_data_make)
+
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler: Callable[[argparse.Namespace], int] = args.handler
+    try:
+        return handler(args)
+    except D2T2Error as err:
+        print(f"d2t2: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("d2t2: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,15 @@
+"""Expected errors: the CLI prints them as one line and exits with code 2, no traceback."""
+
+
+class D2T2Error(Exception):
+    """Base class of every error a user can fix (bad input, bad config, unreachable server)."""
+
+    exit_code = 2
+
+
+class DatasetError(D2T2Error):
+    """A dataset that cannot be used: missing, malformed, wrong shapes, NaN, pickled, ..."""
+
+
+class ConfigError(D2T2Error):
+    """A config file or override that does not match its schema."""
