@@ -99,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
             "parameters, e.g. `d2t2 data make frozenlake p=0.6`."
         ),
     )
-    make.add_argument("recipe", metavar="RECIPE", help="frozenlake | tailgate | pointmaze | gambling")
+    make.add_argument(
+        "recipe", metavar="RECIPE", help="frozenlake | tailgate | pointmaze | gambling"
+    )
     make.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="recipe parameters")
     make.add_argument("--id", default=None, help="dataset id (default: derived from the recipe)")
     make.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

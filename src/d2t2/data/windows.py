@@ -1,0 +1,151 @@
+"""Context windows of length K over episodes, gathered for a whole batch at once.
+
+Padding is on the **left**: the window that ends at step t puts s_t at position K-1 and the
+earlier steps of the same episode before it; when t is fewer than K-1 steps into its episode the
+leftmost positions are padding (zeros, ``mask`` False, timestep 0). Every step of the data is
+therefore the last position of exactly one window, which is where the sequence stages read their
+prediction (and the position the evaluation engine queries).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from d2t2.data.trajectories import Trajectories
+
+SAMPLING_MODES = ("steps", "episodes")
+
+
+def window_rows(
+    trajectories: Trajectories, ends: np.ndarray, context_length: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices (B, K) of the windows ending at ``ends`` and their mask (B, K).
+
+    Padded positions point at the window's own first real row (a valid index, then zeroed),
+    so every gather below is one fancy-index with no bounds checks in Python.
+    """
+    ends = np.asarray(ends, dtype=np.int64)
+    offsets = np.arange(1 - context_length, 1, dtype=np.int64)  # (K,) = -(K-1) .. 0
+    rows = ends[:, None] + offsets[None, :]  # (B, K)
+    starts = trajectories.episode_starts[trajectories.episode_index[ends]]  # (B,)
+    mask = rows >= starts[:, None]
+    np.maximum(rows, starts[:, None], out=rows)
+    return rows, mask
+
+
+def gather_windows(
+    trajectories: Trajectories,
+    ends: np.ndarray,
+    context_length: int,
+    label_columns: tuple[str, ...] | None = None,
+) -> dict[str, np.ndarray]:
+    """The batch of windows ending at the global step indices ``ends`` (see module docstring).
+
+    Returns ``observations`` (B, K, obs_dim), ``actions`` (B, K[, act_dim]), ``rewards`` and
+    ``returns_to_go`` (B, K), ``timesteps`` (B, K) int64, ``mask`` (B, K) bool, and every
+    label column (all by default) as (B, K[, d]).
+    """
+    rows, mask = window_rows(trajectories, ends, context_length)
+    columns: dict[str, np.ndarray] = {
+        "observations": trajectories.observations,
+        "actions": trajectories.actions,
+        "rewards": trajectories.rewards,
+        "returns_to_go": trajectories.returns_to_go(),
+        "timesteps": trajectories.timesteps,
+    }
+    names = trajectories.labels.keys() if label_columns is None else label_columns
+    for name in names:
+        columns[name] = trajectories.labels[name]
+    batch = {name: _masked_take(column, rows, mask) for name, column in columns.items()}
+    batch["mask"] = mask
+    return batch
+
+
+def gather_transitions(
+    trajectories: Trajectories, steps: np.ndarray, label_columns: tuple[str, ...] | None = None
+) -> dict[str, np.ndarray]:
+    """(s, a, r, s', terminal) rows for the value stage; ``terminals`` excludes truncations."""
+    steps = np.asarray(steps, dtype=np.int64)
+    batch = {
+        "observations": trajectories.observations[steps],
+        "actions": trajectories.actions[steps],
+        "rewards": trajectories.rewards[steps],
+        "next_observations": trajectories.next_observations[steps],
+        "terminals": trajectories.terminations[steps].astype(np.float32),
+    }
+    names = trajectories.labels.keys() if label_columns is None else label_columns
+    for name in names:
+        batch[name] = trajectories.labels[name][steps]
+    return batch
+
+
+def _masked_take(column: np.ndarray, rows: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    out = column[rows]  # (B, K, ...)
+    out[~mask] = 0
+    return out
+
+
+class StepSampler:
+    """Random batches of step indices, reproducible from (seed, epoch).
+
+    ``sampling="steps"``: uniform over the candidate steps, i.e. an episode is chosen with
+    probability proportional to its length (the official DT recipe). ``sampling="episodes"``:
+    an episode uniformly, then a step uniformly inside it, so short episodes count as much as
+    long ones.
+    """
+
+    def __init__(
+        self,
+        trajectories: Trajectories,
+        candidate_steps: np.ndarray,
+        batch_size: int,
+        num_batches: int,
+        seed: int = 0,
+        sampling: str = "steps",
+    ) -> None:
+        if sampling not in SAMPLING_MODES:
+            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, not {sampling!r}")
+        self.candidates = np.asarray(candidate_steps, dtype=np.int64)
+        self.batch_size = batch_size
+        self.num_batches = num_batches
+        self.seed = seed
+        self.epoch = 0
+        self._cumulative: np.ndarray | None = None
+        if sampling == "episodes":
+            episode = trajectories.episode_index[self.candidates]
+            steps_per_episode = np.bincount(episode, minlength=trajectories.num_episodes)
+            weights = 1.0 / steps_per_episode[episode]
+            self._cumulative = np.cumsum(weights / weights.sum())
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        rng = np.random.default_rng((self.seed, self.epoch))
+        self.epoch += 1
+        for _ in range(self.num_batches):
+            if self._cumulative is None:
+                picks = rng.integers(0, self.candidates.shape[0], size=self.batch_size)
+            else:
+                u = rng.random(self.batch_size)
+                picks = np.minimum(
+                    np.searchsorted(self._cumulative, u, side="right"), self.candidates.shape[0] - 1
+                )
+            yield self.candidates[picks]
+
+
+class SequentialSteps:
+    """Every candidate step once, in order, in batches (validation and labelling passes)."""
+
+    def __init__(self, candidate_steps: np.ndarray, batch_size: int) -> None:
+        self.candidates = np.asarray(candidate_steps, dtype=np.int64)
+        self.batch_size = batch_size
+
+    def __len__(self) -> int:
+        return -(-self.candidates.shape[0] // self.batch_size)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        for start in range(0, self.candidates.shape[0], self.batch_size):
+            yield self.candidates[start : start + self.batch_size]
