@@ -60,6 +60,31 @@ def _data_make(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configs_list(args: argparse.Namespace) -> int:
+    from d2t2.config import list_configs
+
+    listing = list_configs(args.kind)
+    if args.json:
+        print_json_last(listing)
+        return 0
+    for kind, names in listing.items():
+        print(f"{kind} ({len(names)}):")
+        for name in names:
+            print(f"  {name}")
+    return 0
+
+
+def _configs_show(args: argparse.Namespace) -> int:
+    from d2t2.config import config_path, find_kind, load_named, to_yaml
+
+    kind = args.kind or find_kind(args.name)
+    if args.resolved:
+        print(to_yaml(load_named(kind, args.name)), end="")
+    else:
+        print(config_path(kind, args.name).read_text(), end="")
+    return 0
+
+
 # --- parser ---------------------------------------------------------------------------------
 
 
@@ -111,12 +136,37 @@ def build_parser() -> argparse.ArgumentParser:
     )
     make.set_defaults(handler=_data_make)
 
+    configs = commands.add_parser("configs", help="list and show the named configs in conf/")
+    configs_commands = configs.add_subparsers(dest="configs_command", metavar="CONFIGS_COMMAND")
+    configs_commands.required = True
+    clist = configs_commands.add_parser("list", help="list configs, optionally of one kind")
+    clist.add_argument("kind", nargs="?", default=None, help="env | data | stage | experiment")
+    clist.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    clist.set_defaults(handler=_configs_list)
+    cshow = configs_commands.add_parser("show", help="print a config (--resolved: composed)")
+    cshow.add_argument("name", metavar="NAME")
+    cshow.add_argument("--kind", default=None, help="disambiguate when names clash")
+    cshow.add_argument(
+        "--resolved",
+        action="store_true",
+        help="compose extends/references, validate, and print the result",
+    )
+    cshow.set_defaults(handler=_configs_show)
+
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # argparse stops filling a nargs="*" positional at the first option, so key=value pairs
+    # written after an option (`d2t2 data make gambling --episodes 3 steps=2`) come back as
+    # leftovers: they are overrides too. Anything else is still an error.
+    args, leftovers = parser.parse_known_args(argv)
+    if leftovers:
+        if hasattr(args, "overrides") and all("=" in x and not x.startswith("-") for x in leftovers):
+            args.overrides = [*args.overrides, *leftovers]
+        else:
+            parser.error(f"unrecognized arguments: {' '.join(leftovers)}")
     handler: Callable[[argparse.Namespace], int] = args.handler
     try:
         return handler(args)

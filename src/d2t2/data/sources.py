@@ -23,8 +23,9 @@ from d2t2.data.trajectories import (
 )
 from d2t2.errors import DatasetError
 
-#: Minari's id grammar: optional namespaces, a name, a version: ``mujoco/hopper/medium-v0``.
-MINARI_ID = re.compile(r"^(?:[A-Za-z0-9_.\-]+/)*[A-Za-z0-9_.\-]+-v\d+$")
+#: Minari's id grammar: an optional namespace (>= 2 characters, may nest), a name of letters,
+#: digits, ``_`` and ``-``, and a version: ``mujoco/hopper/medium-v0``. No dots.
+MINARI_ID = re.compile(r"^(?:[-_\w][-_\w/]*[-_\w]/)?[-_\w]+?-v\d+$")
 
 NPZ_REQUIRED = ("observations", "actions", "rewards", "terminations", "truncations")
 
@@ -47,7 +48,7 @@ def minari_root() -> Path:
 
 
 def check_minari_id(dataset_id: str) -> None:
-    if not MINARI_ID.match(dataset_id):
+    if not MINARI_ID.fullmatch(dataset_id):
         raise DatasetError(
             f"{dataset_id!r} is not a Minari dataset id (expected namespace/name-vN, e.g. "
             "'d2t2/frozenlake-4x4-p0.6-v0') nor an existing .npz file"

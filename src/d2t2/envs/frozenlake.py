@@ -1,0 +1,222 @@
+"""Stochastic FrozenLake (paper section 4 and appendix C.2) and its exact optimal solution.
+
+The paper varies ``p``, the probability that the agent moves the way it intended; the remaining
+``1 - p`` is split evenly over the two perpendicular moves (gymnasium's ``success_rate`` of a
+slippery ``FrozenLake-v1``). Since the transition model is known, finite-horizon value iteration
+gives the exact optimal success probability within the time limit: the reference for "% of
+optimal" in evaluation, with no Monte Carlo error and no trained expert needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.toy_text.frozen_lake import MAPS, FrozenLakeEnv
+
+DEFAULT_P = 0.6
+DEFAULT_HORIZON = 100
+
+MapSpec = str | Sequence[str]
+
+
+def resolve_desc(map_name_or_desc: MapSpec) -> list[str]:
+    """A map name (``"4x4"``, ``"8x8"``), rows joined by commas (``"SFF,FHF,FFG"``) or a list of
+    rows -> the list of row strings.
+
+    Custom maps must be rectangular, use only ``SFHG``, and contain exactly one ``S`` and at least
+    one ``G`` (a map without a start or goal has no meaningful success rate).
+    """
+    if isinstance(map_name_or_desc, str):
+        if map_name_or_desc in MAPS:
+            rows = list(MAPS[map_name_or_desc])
+        elif "," in map_name_or_desc or set(map_name_or_desc) <= set("SFHG"):
+            rows = [r.strip() for r in map_name_or_desc.split(",")]
+        else:
+            raise ValueError(
+                f"unknown map {map_name_or_desc!r}: use one of {sorted(MAPS)} or rows such as "
+                "'SFFF,FHFH,FFFH,HFFG'"
+            )
+    else:
+        rows = [str(r) for r in map_name_or_desc]
+    if not rows or any(len(r) != len(rows[0]) for r in rows) or not rows[0]:
+        raise ValueError(f"map rows must be non-empty and of equal length, got {rows}")
+    letters = "".join(rows)
+    if set(letters) - set("SFHG"):
+        raise ValueError(f"map may only use the letters S, F, H, G, got {rows}")
+    if letters.count("S") != 1 or "G" not in letters:
+        raise ValueError(f"map needs exactly one S and at least one G, got {rows}")
+    return rows
+
+
+class StochasticFrozenLakeEnv(gym.Env):
+    """Slippery FrozenLake with intended-move probability ``p``.
+
+    Observations are one-hot ``Box(0, 1, (n_states,), float32)`` by default (what DoC and the
+    paper feed to sequence models); ``one_hot=False`` gives gymnasium's ``Discrete(n_states)``.
+    Reward 1 on reaching the goal, 0 otherwise; reaching a goal or hole terminates. The 100-step
+    time limit comes from the registration (``d2t2/StochasticFrozenLake-v0``).
+    ``info["outcome"]`` is ``"success"`` (goal) or ``"failure"`` (hole) when an episode
+    terminates; a time-limit truncation is a ``"timeout"`` (see :mod:`d2t2.envs.outcomes`).
+    """
+
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        p: float = DEFAULT_P,
+        map_name: str = "4x4",
+        desc: Sequence[str] | None = None,
+        one_hot: bool = True,
+        render_mode: str | None = None,
+    ) -> None:
+        if not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"p must lie in [0, 1], got {p}")
+        self.p = float(p)
+        self.desc_rows = resolve_desc(desc if desc is not None else map_name)
+        self.one_hot = bool(one_hot)
+        self.render_mode = render_mode
+        self._lake = FrozenLakeEnv(
+            render_mode=render_mode,
+            desc=self.desc_rows,
+            is_slippery=True,
+            success_rate=self.p,
+        )
+        self.n_states = int(self._lake.observation_space.n)
+        self.action_space = spaces.Discrete(4)
+        if self.one_hot:
+            self.observation_space = spaces.Box(0.0, 1.0, (self.n_states,), dtype=np.float32)
+        else:
+            self.observation_space = spaces.Discrete(self.n_states)
+
+    def _obs(self, state: int) -> Any:
+        if not self.one_hot:
+            return int(state)
+        obs = np.zeros(self.n_states, dtype=np.float32)
+        obs[int(state)] = 1.0
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        # The inner env keeps its own RNG for the slips: seed it from ours so one seed fixes both.
+        inner_seed = None if seed is None else int(self.np_random.integers(2**31))
+        state, info = self._lake.reset(seed=inner_seed)
+        return self._obs(state), dict(info)
+
+    def step(self, action):
+        state, reward, terminated, truncated, info = self._lake.step(int(action))
+        info = dict(info)
+        if terminated:
+            info["outcome"] = "success" if reward > 0 else "failure"
+        return self._obs(state), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        return self._lake.render()
+
+    def close(self) -> None:
+        self._lake.close()
+
+    @property
+    def state(self) -> int:
+        """The current cell index (row * ncol + col)."""
+        return int(self._lake.s)
+
+
+# --- exact solution -------------------------------------------------------------------------
+
+
+def transition_model(
+    map_name_or_desc: MapSpec, p: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The true MDP of a (map, p): ``P`` (S, A, S'), ``R`` (S, A) expected immediate reward,
+    ``terminal`` (S,) bool (goal and hole cells), ``start`` (S,) initial distribution.
+
+    Built from gymnasium's own transition table, so it cannot drift from the simulator.
+    """
+    lake = FrozenLakeEnv(desc=resolve_desc(map_name_or_desc), is_slippery=True, success_rate=p)
+    n_s, n_a = int(lake.observation_space.n), int(lake.action_space.n)
+    trans = np.zeros((n_s, n_a, n_s))
+    reward = np.zeros((n_s, n_a))
+    for s in range(n_s):
+        for a in range(n_a):
+            for prob, s2, r, _done in lake.P[s][a]:
+                trans[s, a, s2] += prob
+                reward[s, a] += prob * r
+    letters = np.asarray(lake.desc, dtype="U1").ravel()
+    terminal = np.isin(letters, ["G", "H"])
+    return trans, reward, terminal, lake.initial_state_distrib.copy()
+
+
+def finite_horizon_value_iteration(
+    trans: np.ndarray, reward: np.ndarray, terminal: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Backward induction over ``horizon`` steps, undiscounted (the time limit is the horizon).
+
+    Returns ``values`` (horizon + 1, S), ``values[k]`` = optimal expected return with k steps
+    left, and ``policy`` (horizon, S) int, ``policy[t]`` = optimal action at time step t (k =
+    horizon - t steps left). Ties go to the lowest action index, so the policy is deterministic.
+    Terminal states are absorbing with value 0.
+    """
+    n_s = trans.shape[0]
+    values = np.zeros((horizon + 1, n_s))
+    policy = np.zeros((horizon, n_s), dtype=np.int64)
+    for k in range(1, horizon + 1):
+        q = reward + trans @ values[k - 1]  # (S, A)
+        q[terminal] = 0.0
+        values[k] = q.max(axis=1)
+        policy[horizon - k] = q.argmax(axis=1)
+    return values, policy
+
+
+def optimal_policy(
+    map_name_or_desc: MapSpec, p: float, horizon: int = DEFAULT_HORIZON
+) -> np.ndarray:
+    """Time-dependent optimal policy (horizon, S): ``policy[t, s]`` is the action at step t."""
+    trans, reward, terminal, _ = transition_model(map_name_or_desc, p)
+    return finite_horizon_value_iteration(trans, reward, terminal, horizon)[1]
+
+
+def optimal_success_probability(
+    map_name_or_desc: MapSpec, p: float, horizon: int = DEFAULT_HORIZON
+) -> float:
+    """Exact probability that the best policy reaches the goal within ``horizon`` steps."""
+    trans, reward, terminal, start = transition_model(map_name_or_desc, p)
+    values, _ = finite_horizon_value_iteration(trans, reward, terminal, horizon)
+    return float(start @ values[horizon])
+
+
+def policy_success_probability(
+    action_probs: np.ndarray, map_name_or_desc: MapSpec, p: float, horizon: int = DEFAULT_HORIZON
+) -> float:
+    """Exact success probability within ``horizon`` steps of a stochastic policy.
+
+    ``action_probs`` is (S, A) for a stationary policy or (horizon, S, A) for a time-dependent
+    one (a deterministic policy is a one-hot of its actions). Used for the random-policy reference
+    ``ref_min_score`` and for the epsilon-greedy behaviour's expected success.
+    """
+    trans, reward, terminal, start = transition_model(map_name_or_desc, p)
+    probs = np.asarray(action_probs, dtype=np.float64)
+    if probs.ndim == 2:
+        probs = np.broadcast_to(probs, (horizon, *probs.shape))
+    values = np.zeros(trans.shape[0])
+    for t in range(horizon - 1, -1, -1):
+        q = reward + trans @ values
+        q[terminal] = 0.0
+        values = (probs[t] * q).sum(axis=1)
+    return float(start @ values)
+
+
+__all__ = [
+    "DEFAULT_HORIZON",
+    "DEFAULT_P",
+    "StochasticFrozenLakeEnv",
+    "finite_horizon_value_iteration",
+    "optimal_policy",
+    "optimal_success_probability",
+    "policy_success_probability",
+    "resolve_desc",
+    "transition_model",
+]
