@@ -85,6 +85,39 @@ def _configs_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    from d2t2.pipeline import run_pipeline
+
+    result = run_pipeline(
+        args.experiment, args.overrides, smoke=args.smoke, progress=not args.no_progress
+    )
+    summary = {
+        "experiment": result.experiment,
+        "method": result.config["method"],
+        "dataset": result.dataset_id,
+        "dataset_digest": result.dataset_digest,
+        "stages": {
+            name: {"cached": r.cached, "key": r.key, "directory": str(r.directory)}
+            for name, r in result.stages.items()
+        },
+        "bundle": str(result.bundle_path),
+    }
+    if args.json:
+        print_json_last(summary)
+    else:
+        for name, r in result.stages.items():
+            state = "cached" if r.cached else "trained"
+            print(f"stage {name:<9} {state:<8} {r.directory}")
+        print(f"bundle {result.bundle_path}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from d2t2.evaluation.command import run
+
+    return run(args)
+
+
 # --- parser ---------------------------------------------------------------------------------
 
 
@@ -153,23 +186,97 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cshow.set_defaults(handler=_configs_show)
 
+    commands.add_parser(
+        "fit",
+        help="train one stage with LightningCLI (`d2t2 fit --help` lists its options)",
+        add_help=False,
+    )
+
+    run = commands.add_parser(
+        "run",
+        help="run a named experiment end to end (dataset, every stage, bundle)",
+        description=(
+            "Run the pipeline of a named experiment (`d2t2 configs list experiment`): make the "
+            "dataset if needed, train each stage of the method in order (finished stages are "
+            "cached by a hash of their config and inputs), and export the policy bundle. "
+            "key=value pairs override config keys, e.g. `stages.policy.params.n_layer=4 seed=1`."
+        ),
+    )
+    run.add_argument("experiment", metavar="EXPERIMENT", help="e.g. frozenlake-d2t2")
+    run.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
+    run.add_argument(
+        "--smoke", action="store_true", help="a handful of steps per stage on a small dataset"
+    )
+    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    run.set_defaults(handler=_run)
+
+    ev = commands.add_parser(
+        "evaluate",
+        help="roll a policy bundle out on its env: metrics, per-episode records, plots",
+        description=(
+            "Evaluate MODEL (a local bundle folder, or an MLflow URI: models:/name@alias, "
+            "models:/name/3, runs:/...) with batched, KV-cached rollouts on a gymnasium vector "
+            "env. Unset options follow the bundle's evaluation config. Writes metrics.json, "
+            "episodes.json/.csv and PNG plots (see docs/evaluation.md)."
+        ),
+    )
+    ev.add_argument("model", metavar="MODEL", help="bundle folder or MLflow model URI")
+    ev.add_argument("--env", default=None, metavar="ID", help="evaluate on another env id")
+    ev.add_argument(
+        "--env-kwarg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env constructor argument (repeatable), e.g. --env-kwarg p=0.8",
+    )
+    ev.add_argument("--episodes", type=int, default=None, metavar="N")
+    ev.add_argument("--num-envs", type=int, default=None, metavar="M", help="parallel envs")
+    ev.add_argument("--seed", type=int, default=None, metavar="S")
+    ev.add_argument("--rtg-target", type=float, default=None, help="DT: the initial target")
+    ev.add_argument(
+        "--rtg-grid", default=None, metavar="X,Y,...", help="DT(t): best of these targets"
+    )
+    ev.add_argument("--out", default=None, help="results folder (default under $D2T2_HOME)")
+    ev.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ev.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    ev.set_defaults(handler=_evaluate)
+
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["fit"]:
+        # LightningCLI parses its own arguments (including --help and --print_config).
+        return _guarded(lambda: _fit(argv[1:]))
     parser = build_parser()
     # argparse stops filling a nargs="*" positional at the first option, so key=value pairs
     # written after an option (`d2t2 data make gambling --episodes 3 steps=2`) come back as
     # leftovers: they are overrides too. Anything else is still an error.
     args, leftovers = parser.parse_known_args(argv)
     if leftovers:
-        if hasattr(args, "overrides") and all("=" in x and not x.startswith("-") for x in leftovers):
+        if hasattr(args, "overrides") and all(
+            "=" in x and not x.startswith("-") for x in leftovers
+        ):
             args.overrides = [*args.overrides, *leftovers]
         else:
             parser.error(f"unrecognized arguments: {' '.join(leftovers)}")
     handler: Callable[[argparse.Namespace], int] = args.handler
+    return _guarded(lambda: handler(args))
+
+
+def _fit(argv: list[str]) -> int:
+    from d2t2.fit import run_fit_cli
+
+    return run_fit_cli(argv)
+
+
+def _guarded(call: Callable[[], int]) -> int:
+    """Run a handler; expected errors become one line on stderr and exit code 2."""
     try:
-        return handler(args)
+        return call()
     except D2T2Error as err:
         print(f"d2t2: error: {err}", file=sys.stderr)
         return err.exit_code

@@ -13,3 +13,11 @@ class DatasetError(D2T2Error):
 
 class ConfigError(D2T2Error):
     """A config file or override that does not match its schema."""
+
+
+class ModelError(D2T2Error):
+    """A model bundle that cannot be used: missing files, not a d2t2 bundle, pickled weights."""
+
+
+class TrackingError(D2T2Error):
+    """The MLflow tracking server or registry cannot be reached or refused a request."""

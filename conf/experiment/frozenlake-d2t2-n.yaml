@@ -1,0 +1,2 @@
+extends: frozenlake
+method: d2t2-n

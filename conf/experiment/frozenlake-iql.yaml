@@ -1,0 +1,2 @@
+extends: frozenlake
+method: iql

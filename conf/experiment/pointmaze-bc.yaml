@@ -1,0 +1,2 @@
+extends: pointmaze
+method: bc

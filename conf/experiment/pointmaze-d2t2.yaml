@@ -1,0 +1,2 @@
+extends: pointmaze
+method: d2t2

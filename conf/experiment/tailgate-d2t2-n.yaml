@@ -1,0 +1,2 @@
+extends: tailgate
+method: d2t2-n

@@ -1,0 +1,26 @@
+# Task base: Tailgate driving with the stop mark at d_mark = 50 m (paper Fig. 2a, Table 4).
+# Context 5 and gamma 0.85 are the appendix's best settings (Tables 5 and 8).
+description: Tailgate driving, d_mark = 50 m, 2800 IDM-driver episodes
+method: d2t2
+gamma: 0.85
+env:
+  config: tailgate
+  kwargs:
+    d_mark: ${data.recipe_params.d_mark}
+data: tailgate
+stages:
+  value:
+    config: value
+  guidance:
+    config: guidance
+  latent:
+    config: latent
+  policy:
+    config: policy
+    params:
+      n_layer: 4
+      n_head: 8
+evaluation:
+  episodes: 100
+  num_envs: 10
+registered_model_name: tailgate-${method}

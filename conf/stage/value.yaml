@@ -1,0 +1,13 @@
+# IQL (Kostrikov et al. 2022) as CORL writes it: expectile V, twin Q with a Polyak target,
+# advantage-weighted actor. max_steps counts whole IQL updates (V, Q and actor once each).
+kind: value
+params:
+  gamma: 0.99
+  expectile: 0.7
+  beta: 3.0
+  tau: 0.005
+  hidden_dim: 256
+  n_hidden: 2
+  lr: 0.0003
+trainer:
+  max_steps: 5000

@@ -1,0 +1,171 @@
+"""Policy bundles: everything deployment needs, as safetensors plus one JSON manifest.
+
+A bundle is a folder::
+
+    manifest.json           format marker, method, env id and kwargs, spaces, config, dataset digest
+    policy.safetensors      the trained stage modules, one file each (no pickle anywhere)
+    guidance.safetensors    (D2T2, D2T2-n)
+    latent.safetensors      (D2T2)
+    value.safetensors       (VDT, IQL)
+
+Each module entry of the manifest names a stage *kind* from the stage registry
+(:data:`d2t2.stages.STAGES`) and its constructor hyperparameters; loading rebuilds the module
+from that registry and fills it with ``safetensors.torch.load_file``, so loading a bundle never
+imports an arbitrary path nor unpickles anything. Normalisation statistics are buffers inside the
+modules' state dicts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from d2t2.errors import ModelError
+
+BUNDLE_FORMAT = "d2t2-policy-bundle"
+BUNDLE_VERSION = 1
+MANIFEST = "manifest.json"
+#: Extensions that mean pickle: a bundle holding one is refused before anything is read.
+PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".ckpt", ".bin", ".joblib")
+
+
+@dataclass
+class Bundle:
+    """A loaded bundle: the manifest and the rebuilt modules (in eval mode)."""
+
+    path: Path
+    manifest: dict[str, Any]
+    modules: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        return self.manifest["method"]
+
+    @property
+    def env(self) -> dict[str, Any]:
+        return self.manifest["env"]
+
+
+def save_bundle(path: str | os.PathLike[str], modules: dict[str, Any], manifest: dict) -> Path:
+    """Write ``modules`` (name -> stage module with ``hparams``) and the manifest into ``path``.
+
+    Writes into a temporary sibling folder and renames it at the end, so a failure never
+    leaves a half-written bundle where a good one was.
+    """
+    import shutil
+
+    from safetensors.torch import save_file
+
+    from d2t2.stages import STAGES
+
+    target = Path(path)
+    tmp = target.with_name(target.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    entries = {}
+    for name, module in modules.items():
+        state = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+        save_file(state, tmp / f"{name}.safetensors")
+        entries[name] = {
+            "kind": next(k for k, cls in STAGES.items() if type(module) is cls),
+            "hparams": _jsonable(dict(module.hparams)),
+            "weights": f"{name}.safetensors",
+        }
+    full = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, **manifest, "modules": entries}
+    (tmp / MANIFEST).write_text(json.dumps(_jsonable(full), indent=2, sort_keys=True) + "\n")
+    if target.exists():
+        shutil.rmtree(target)
+    tmp.rename(target)
+    return target
+
+
+def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The manifest of a bundle folder, checked to be ours; refuses pickled files."""
+    folder = Path(path)
+    if not folder.is_dir():
+        raise ModelError(f"{folder}: no such model bundle folder")
+    pickled = sorted(p.name for p in folder.rglob("*") if p.suffix.lower() in PICKLE_SUFFIXES)
+    if pickled:
+        raise ModelError(
+            f"{folder}: refusing a bundle with pickle files ({', '.join(pickled)}); d2t2 bundles "
+            "hold only safetensors and a JSON manifest"
+        )
+    manifest_path = folder / MANIFEST
+    if not manifest_path.is_file():
+        raise ModelError(f"{folder}: not a d2t2 model bundle (no {MANIFEST})")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ModelError(f"{manifest_path}: not valid JSON ({err})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
+        raise ModelError(f"{manifest_path}: not a d2t2 policy bundle manifest")
+    if manifest.get("version") != BUNDLE_VERSION:
+        raise ModelError(
+            f"{manifest_path}: bundle version {manifest.get('version')} is not supported "
+            f"(this d2t2 reads version {BUNDLE_VERSION})"
+        )
+    modules = manifest.get("modules")
+    if not isinstance(modules, dict) or not modules:
+        raise ModelError(f"{manifest_path}: the manifest lists no modules")
+    for name, entry in modules.items():
+        weights = entry.get("weights", "") if isinstance(entry, dict) else ""
+        if not weights.endswith(".safetensors") or "/" in weights or "\\" in weights:
+            raise ModelError(f"{manifest_path}: module {name!r} must name a local .safetensors")
+        if not (folder / weights).is_file():
+            raise ModelError(f"{folder}: module {name!r} weights file {weights} is missing")
+    return manifest
+
+
+def load_bundle(path: str | os.PathLike[str], map_location: str = "cpu") -> Bundle:
+    """Rebuild every module of a bundle from the stage registry and its safetensors."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from d2t2.config import validate_stage_params
+    from d2t2.errors import ConfigError
+    from d2t2.stages import STAGES
+
+    folder = Path(path)
+    manifest = read_manifest(folder)
+    modules = {}
+    for name, entry in manifest["modules"].items():
+        kind, hparams = entry.get("kind"), entry.get("hparams", {})
+        try:
+            validate_stage_params(kind, hparams, f"{folder / MANIFEST}: modules.{name}")
+        except ConfigError as err:
+            raise ModelError(str(err)) from None
+        module = STAGES[kind](**hparams)
+        try:
+            state = load_file(folder / entry["weights"], device=map_location)
+        except (SafetensorError, OSError, ValueError) as err:
+            raise ModelError(
+                f"{folder / entry['weights']}: not a readable safetensors file ({err})"
+            ) from None
+        missing, unexpected = module.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ModelError(
+                f"{folder / entry['weights']}: weights do not match a {kind} stage "
+                f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
+        module.eval()
+        modules[name] = module
+    return Bundle(path=folder, manifest=manifest, modules=modules)
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON types: numpy scalars/arrays and tuples become numbers and lists."""
+    import numpy as np
+
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

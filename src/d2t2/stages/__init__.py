@@ -1,0 +1,29 @@
+"""The training stages (LightningModules), in pipeline order.
+
+Each declares ``data_view`` ("windows" or "transitions") for
+:class:`d2t2.data.TrajectoryDataModule` and keeps the normalisation it needs in buffers.
+"""
+
+from d2t2.stages.common import TrainingDivergedError
+from d2t2.stages.guidance import GuidanceStage
+from d2t2.stages.latent import LatentStage
+from d2t2.stages.policy import CONDITIONINGS, PolicyStage
+from d2t2.stages.value import ValueStage, asymmetric_l2_loss
+
+STAGES = {
+    "value": ValueStage,
+    "guidance": GuidanceStage,
+    "latent": LatentStage,
+    "policy": PolicyStage,
+}
+
+__all__ = [
+    "CONDITIONINGS",
+    "STAGES",
+    "GuidanceStage",
+    "LatentStage",
+    "PolicyStage",
+    "TrainingDivergedError",
+    "ValueStage",
+    "asymmetric_l2_loss",
+]

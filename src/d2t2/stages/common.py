@@ -1,0 +1,204 @@
+"""What every stage shares: normalisation buffers, finiteness checks, optimisers, denormals.
+
+Normalisation. Each stage holds the statistics deployment needs as registered buffers
+(``obs_mean``, ``obs_std``, ``return_scale``), so a ``state_dict`` or checkpoint is
+self-contained. They are filled once, in ``setup``, from the attached data module
+(``observation_stats() -> (mean, std)`` and ``return_scale() -> float`` of
+:class:`d2t2.data.TrajectoryDataModule`), unless they were passed to the constructor or already
+loaded from a checkpoint (``stats_ready``), so resuming or fine-tuning never silently swaps
+them.
+
+Divergence. A non-finite loss raises :class:`TrainingDivergedError` *before* the optimiser
+step. Lightning's checkpoint callback saves only at the end of a step or epoch, so the last
+checkpoint on disk stays the last good one (``tests/test_stages.py`` checks this).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import lightning as L
+import torch
+from lightning.pytorch.utilities import rank_zero_warn
+
+from d2t2.errors import D2T2Error
+from d2t2.nn import decay_param_groups
+
+
+class TrainingDivergedError(D2T2Error):
+    """A loss became NaN or infinite: lower the learning rate, enable gradient clipping or
+    check the data. Nothing was saved over the last good checkpoint."""
+
+
+def check_finite(loss: torch.Tensor, what: str, update: int) -> torch.Tensor:
+    """Return ``loss`` if finite, else raise :class:`TrainingDivergedError`.
+
+    (One host sync per call: negligible next to a transformer step, and the only way to stop
+    before the optimiser applies a NaN gradient.)"""
+    if not bool(torch.isfinite(loss)):
+        raise TrainingDivergedError(
+            f"{what} became {loss.item()} at update {update}: training diverged (lower the "
+            "learning rate, enable gradient clipping or check the data); the last checkpoint "
+            "on disk is from before this update"
+        )
+    return loss
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x (B, K) over the real steps (mask True)."""
+    mask = mask.to(x.dtype)
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def adamw_with_warmup(
+    module: torch.nn.Module, lr: float, weight_decay: float, warmup_steps: int
+) -> dict:
+    """AdamW (decay only on >= 2-D weights) with a linear warmup to ``lr`` over
+    ``warmup_steps`` optimiser steps, then constant (the DT recipe), for configure_optimizers."""
+    optimizer = torch.optim.AdamW(decay_param_groups(module, weight_decay), lr=lr)
+    warmup = max(1, warmup_steps)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min(1.0, (step + 1) / warmup)
+    )
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+class StageModule(L.LightningModule):
+    """Base of the four stages. Subclasses set ``data_view`` and call ``save_hyperparameters``.
+
+    ``grad_clip`` (max gradient norm, 0 = off) is applied by :meth:`configure_gradient_clipping`
+    under automatic optimisation when the Trainer sets none, and by the value stage's manual
+    steps, so the one setting lives in the stage's config (and its checkpoint).
+    """
+
+    data_view: str = "windows"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        grad_clip: float = 0.0,
+        obs_mean: Sequence[float] | None = None,
+        obs_std: Sequence[float] | None = None,
+        return_scale: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.grad_clip = grad_clip
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("return_scale", torch.tensor(1.0))
+        self.register_buffer("stats_ready", torch.tensor(False))
+        if obs_mean is not None or obs_std is not None or return_scale is not None:
+            self.set_normalization(obs_mean, obs_std, return_scale)
+
+    # --- normalisation -------------------------------------------------------------------
+
+    @torch.no_grad()
+    def set_normalization(
+        self,
+        obs_mean: Sequence[float] | None = None,
+        obs_std: Sequence[float] | None = None,
+        return_scale: float | None = None,
+    ) -> None:
+        """Fix the statistics (missing ones keep their identity defaults)."""
+        if obs_mean is not None:
+            self.obs_mean.copy_(torch.as_tensor(obs_mean, dtype=torch.float32))
+        if obs_std is not None:
+            std = torch.as_tensor(obs_std, dtype=torch.float32)
+            # A constant column (std ~ 0) is left unscaled rather than blown up.
+            self.obs_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        if return_scale is not None:
+            if not (math.isfinite(return_scale) and return_scale > 0):
+                raise ValueError(f"return_scale must be a positive number, got {return_scale}")
+            self.return_scale.fill_(return_scale)
+        self.stats_ready.fill_(True)
+
+    def setup(self, stage: str) -> None:
+        if bool(self.stats_ready):
+            return
+        dm = self.trainer.datamodule
+        if dm is None or not hasattr(dm, "observation_stats"):
+            rank_zero_warn(
+                f"{type(self).__name__}: no data module with observation_stats(); training "
+                "on unnormalised observations (pass obs_mean/obs_std to set them)"
+            )
+            return
+        mean, std = dm.observation_stats()
+        scale = dm.return_scale() if hasattr(dm, "return_scale") else None
+        self.set_normalization(mean, std, scale)
+
+    def normalize_observations(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.obs_mean) / self.obs_std
+
+    def denormalize_observations(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.obs_std + self.obs_mean
+
+    # --- training plumbing ---------------------------------------------------------------
+
+    def on_fit_start(self) -> None:
+        # Adam's second moments go denormal on CPUs and make elementwise ops ~5x slower
+        # (measured in shared/REFERENCE.md); flushing them to zero changes nothing measurable.
+        torch.set_flush_denormal(True)
+
+    def configure_gradient_clipping(
+        self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None
+    ) -> None:
+        if gradient_clip_val is None and self.grad_clip > 0:
+            gradient_clip_val, gradient_clip_algorithm = self.grad_clip, "norm"
+        self.clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)
+
+    def log_metric(self, split: str, name: str, *inputs: torch.Tensor, prog_bar: bool = False):
+        """Update ``self.metrics[f"{split}_{name}"]`` (a torchmetrics Metric), logged as
+        ``split/name`` per epoch; training also logs the batch value of scalar metrics as
+        ``train/name_step`` every ``Trainer.log_every_n_steps`` steps.
+
+        Cost: each ``self.log`` call costs ~1 ms of Lightning bookkeeping, and ``on_step``
+        logging of a Metric needs ``Metric.forward`` (a state deep-copy): on small models that
+        was over half the step time. So the Metric object is handed to ``self.log`` once per
+        epoch (Lightning computes and resets it at epoch end; every update counts) and the
+        step values are throttled.
+        """
+        metric = self.metrics[f"{split}_{name}"]
+        inputs = tuple(x.detach() for x in inputs)
+        metric.update(*inputs)
+        key = f"{split}/{name}"
+        if key not in self._logged_this_epoch:
+            self._logged_this_epoch.add(key)
+            self.log(key, metric, on_step=False, on_epoch=True, prog_bar=prog_bar)
+        every = max(self.trainer.log_every_n_steps, 1)
+        if split == "train" and len(inputs) == 1 and self.global_step % every == 0:
+            self.log(f"{key}_step", inputs[0], on_step=True, on_epoch=False)
+
+    @property
+    def _logged_this_epoch(self) -> set[str]:
+        if not hasattr(self, "_logged_keys"):
+            self._logged_keys: set[str] = set()
+        return self._logged_keys
+
+    def on_train_epoch_start(self) -> None:
+        self._logged_this_epoch.clear()
+
+    def on_validation_epoch_start(self) -> None:
+        self._logged_this_epoch.difference_update(
+            {k for k in self._logged_this_epoch if k.startswith("val/")}
+        )
+
+    def check_finite(self, loss: torch.Tensor, what: str = "loss") -> torch.Tensor:
+        return check_finite(loss, f"{type(self).__name__} {what}", self.global_step)
+
+
+def last_real(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """x (B, K, ...) at each row's last real position (mask (B, K)): (B, ...). With the data
+    module's left padding this is position K-1, the step the window was sampled for."""
+    K = mask.shape[1]
+    index = K - 1 - mask.flip(1).to(torch.uint8).argmax(1)  # (B,)
+    return x[torch.arange(x.shape[0], device=x.device), index]
+
+
+class TransformerStage(StageModule):
+    """Shared by the guidance and policy stages: AdamW + warmup over the whole module
+    (``lr``, ``weight_decay``, ``warmup_steps`` hyperparameters)."""
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        return adamw_with_warmup(self, hp.lr, hp.weight_decay, hp.warmup_steps)

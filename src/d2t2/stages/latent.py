@@ -1,0 +1,75 @@
+"""Stage 2 (optional): a VAE over the guidance model's outputs (paper appendix B, eq. 7).
+
+Trained on the per-step ``guidance`` label column (g_zeta's predictions, raw observation space)
+of transition batches, normalised with the observation statistics like the guidance model's
+regression. The loss is the negative ELBO with a KL weight (``kl_weight = 1`` is eq. 7):
+
+    loss = mean_g [ -log p_phi(g | z) + kl_weight * KL(q_psi(z | g) || N(0, I)) ]
+
+The latent guidance fed to the D2T2 policy is :meth:`encode`: the posterior mean by default
+(deterministic at evaluation), or one sample ``G ~ q_psi(. | g)`` as written in Algorithm 2.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torchmetrics import MeanMetric
+
+from d2t2.nn import GaussianVAE
+from d2t2.stages.common import StageModule
+
+
+class LatentStage(StageModule):
+    data_view = "transitions"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        latent_dim: int = 8,
+        hidden_dim: int = 128,
+        n_hidden: int = 2,
+        kl_weight: float = 1.0,
+        input_column: str = "guidance",
+        lr: float = 1e-3,
+        grad_clip: float = 0.0,
+        obs_mean: Sequence[float] | None = None,
+        obs_std: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__(obs_dim, grad_clip, obs_mean, obs_std)
+        self.save_hyperparameters()
+        self.vae = GaussianVAE(obs_dim, latent_dim, hidden_dim, n_hidden)
+        self.metrics = nn.ModuleDict(
+            {f"{s}_{n}": MeanMetric() for s in ("train", "val") for n in ("loss", "recon", "kl")}
+        )
+
+    @torch.no_grad()
+    def encode(self, guidance: torch.Tensor, sample: bool = False) -> torch.Tensor:
+        """Raw guidance (..., obs_dim) -> latent guidance (..., latent_dim)."""
+        return self.vae.encode(self.normalize_observations(guidance), sample=sample)
+
+    def _losses(self, batch) -> dict[str, torch.Tensor]:
+        g = self.normalize_observations(batch[self.hparams.input_column])
+        log_lik, kl = self.vae.elbo_terms(g)
+        recon, kl = -log_lik.mean(), kl.mean()
+        return {"loss": recon + self.hparams.kl_weight * kl, "recon": recon, "kl": kl}
+
+    def training_step(self, batch, batch_idx):
+        losses = self._losses(batch)
+        self.check_finite(losses["loss"])
+        for name, value in losses.items():
+            self.log_metric("train", name, value, prog_bar=name == "loss")
+        return losses["loss"]
+
+    def validation_step(self, batch, batch_idx):
+        for name, value in self._losses(batch).items():
+            self.log_metric("val", name, value, prog_bar=name == "loss")
+
+    def predict_step(self, batch, batch_idx):
+        """Posterior means of a batch's guidance: the latent ``guidance`` column for D2T2."""
+        return self.encode(batch[self.hparams.input_column])
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)

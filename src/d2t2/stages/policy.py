@@ -1,0 +1,217 @@
+"""Stage 3: the decision-transformer family (paper section 3.2, Algorithm 2).
+
+One model, five conditionings (the token in front of each step's state):
+
+============  ==========================================  ===============================
+conditioning  token content (default column)               method
+============  ==========================================  ===============================
+``rtg``       return-to-go / return_scale (returns_to_go)  DT (Chen et al., 2021)
+``value``     V(s_t) / return_scale (value)                VDT (paper section 2.3)
+``guidance``  normalised G_t, observation space (guidance) D2T2-n
+``latent``    VAE latent of G_t (guidance)                 D2T2 (appendix B)
+``none``      no token: (state, action) only               BC (transformer)
+============  ==========================================  ===============================
+
+Training maximises the likelihood of the dataset actions at every real step (Algorithm 2,
+line 4): cross-entropy for discrete actions; for continuous ones squared error of the tanh mean
+(``action_loss="mse"``, DT's choice) or the Gaussian negative log-likelihood
+(``action_loss="gaussian"``, a state-dependent diagonal std).
+
+Evaluation. :meth:`predict_action` recomputes a window batch (DT's exact semantics);
+:meth:`new_cache` / :meth:`observe` / :meth:`append_action` run one step at a time on the KV
+cache (see :mod:`d2t2.nn.transformer` for how its sliding window relates to recomputation).
+Conditioning inputs are always given in raw units (rtg in reward units, guidance in
+observation space); the stage normalises them with its buffers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchmetrics import MeanMetric, MeanSquaredError
+from torchmetrics.classification import MulticlassAccuracy
+
+from d2t2.nn import KVCache, TrajectoryTransformer
+from d2t2.stages.common import TransformerStage, last_real, masked_mean
+
+CONDITIONINGS = ("rtg", "value", "guidance", "latent", "none")
+DEFAULT_COLUMNS = {
+    "rtg": "returns_to_go",
+    "value": "value",
+    "guidance": "guidance",
+    "latent": "guidance",
+    "none": None,
+}
+ACTION_LOSSES = ("mse", "gaussian")
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class PolicyStage(TransformerStage):
+    data_view = "windows"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        discrete_actions: bool,
+        conditioning: str = "guidance",
+        conditioning_column: str | None = None,
+        cond_dim: int | None = None,
+        context_length: int = 20,
+        n_embd: int = 128,
+        n_layer: int = 3,
+        n_head: int = 1,
+        dropout: float = 0.1,
+        max_timestep: int = 1000,
+        action_loss: str = "mse",
+        lr: float = 1e-4,
+        weight_decay: float = 1e-4,
+        warmup_steps: int = 1000,
+        grad_clip: float = 0.25,
+        obs_mean: Sequence[float] | None = None,
+        obs_std: Sequence[float] | None = None,
+        return_scale: float | None = None,
+    ) -> None:
+        super().__init__(obs_dim, grad_clip, obs_mean, obs_std, return_scale)
+        if conditioning not in CONDITIONINGS:
+            raise ValueError(f"conditioning must be one of {CONDITIONINGS}, got {conditioning!r}")
+        if action_loss not in ACTION_LOSSES:
+            raise ValueError(f"action_loss must be one of {ACTION_LOSSES}, got {action_loss!r}")
+        if conditioning == "latent" and cond_dim is None:
+            raise ValueError("conditioning='latent' needs cond_dim (the VAE's latent_dim)")
+        if cond_dim is None:
+            cond_dim = {"rtg": 1, "value": 1, "guidance": obs_dim, "none": 0}[conditioning]
+        self.save_hyperparameters()
+        self.conditioning = conditioning
+        self.column = conditioning_column or DEFAULT_COLUMNS[conditioning]
+        self.discrete = discrete_actions
+        self.model = TrajectoryTransformer(
+            obs_dim,
+            action_dim,
+            discrete_actions,
+            cond_dim=0 if conditioning == "none" else cond_dim,
+            use_actions=True,
+            context_length=context_length,
+            n_embd=n_embd,
+            n_layer=n_layer,
+            n_head=n_head,
+            dropout=dropout,
+            max_timestep=max_timestep,
+        )
+        self.action_head = nn.Linear(n_embd, action_dim)  # logits, or the pre-tanh mean
+        self.log_std_head = (
+            nn.Linear(n_embd, action_dim)
+            if not discrete_actions and action_loss == "gaussian"
+            else None
+        )
+        self.error_name = "action_accuracy" if discrete_actions else "action_mse"
+        metrics = {f"{s}_loss": MeanMetric() for s in ("train", "val")}
+        for s in ("train", "val"):
+            metrics[f"{s}_{self.error_name}"] = (
+                MulticlassAccuracy(num_classes=action_dim, average="micro")
+                if discrete_actions
+                else MeanSquaredError()
+            )
+        self.metrics = nn.ModuleDict(metrics)
+
+    # --- inputs --------------------------------------------------------------------------
+
+    def normalize_conditioning(self, cond: torch.Tensor) -> torch.Tensor:
+        """Raw conditioning -> the token input (..., cond_dim). Scalars (rtg, value) come
+        without a trailing dimension: (B, K) in batches, (B,) at evaluation."""
+        if self.conditioning in ("rtg", "value"):
+            return (cond / self.return_scale).unsqueeze(-1)
+        if self.conditioning == "guidance":
+            return self.normalize_observations(cond)
+        return cond  # latent: already a standardised code
+
+    def _batch_conditioning(self, batch) -> torch.Tensor | None:
+        return None if self.column is None else self.normalize_conditioning(batch[self.column])
+
+    # --- model ---------------------------------------------------------------------------
+
+    def forward(self, batch) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Window batch -> action head outputs at every step: logits (B, K, n) or tanh mean
+        (B, K, A), and the log-std (B, K, A) for the Gaussian loss (else None)."""
+        h = self.model(
+            self.normalize_observations(batch["observations"]),
+            batch["timesteps"],
+            batch["mask"],
+            actions=batch["actions"],
+            cond=self._batch_conditioning(batch),
+        )  # (B, K, C)
+        return self._heads(h)
+
+    def _heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        out = self.action_head(h)
+        if self.discrete:
+            return out, None
+        log_std = None
+        if self.log_std_head is not None:
+            log_std = self.log_std_head(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return torch.tanh(out), log_std
+
+    def _action(self, out: torch.Tensor) -> torch.Tensor:
+        return out.argmax(-1) if self.discrete else out
+
+    def _loss(self, batch, split: str) -> torch.Tensor:
+        out, log_std = self(batch)
+        actions, mask = batch["actions"], batch["mask"]
+        if self.discrete:
+            per_step = F.cross_entropy(out.transpose(1, 2), actions, reduction="none")  # (B, K)
+        else:
+            actions = actions.reshape(out.shape)
+            if log_std is None:
+                per_step = ((out - actions) ** 2).mean(-1)
+            else:
+                nll = -torch.distributions.Normal(out, log_std.exp()).log_prob(actions)
+                per_step = nll.sum(-1)
+        loss = masked_mean(per_step, mask)
+        if split == "train":
+            self.check_finite(loss)
+        self.log_metric(split, "loss", loss, prog_bar=True)
+        self.log_metric(split, self.error_name, self._action(out)[mask], actions[mask])
+        return loss
+
+    def training_step(self, batch, batch_idx):
+        return self._loss(batch, "train")
+
+    def validation_step(self, batch, batch_idx):
+        self._loss(batch, "val")
+
+    # --- evaluation ----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict_action(self, batch) -> torch.Tensor:
+        """The action for the step at each window's last real position: (B,) discrete
+        (greedy), (B, A) continuous (the mean, in [-1, 1])."""
+        out, _ = self(batch)
+        return self._action(last_real(out, batch["mask"]))
+
+    def predict_step(self, batch, batch_idx):
+        return self.predict_action(batch)
+
+    def new_cache(self) -> KVCache:
+        return self.model.new_cache()
+
+    @torch.no_grad()
+    def observe(
+        self,
+        cache: KVCache,
+        observations: torch.Tensor,
+        timesteps: torch.Tensor,
+        conditioning: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Append step t's (cond_t, s_t) and return a_t: observations (B, obs_dim) raw,
+        timesteps (B,), conditioning raw (B,) for rtg/value or (B, d); None for ``none``.
+        Call :meth:`append_action` with the action actually taken before the next step."""
+        cond = None if conditioning is None else self.normalize_conditioning(conditioning)
+        h = self.model.observe(cache, self.normalize_observations(observations), timesteps, cond)
+        return self._action(self._heads(h)[0])
+
+    @torch.no_grad()
+    def append_action(self, cache: KVCache, actions: torch.Tensor, timesteps: torch.Tensor) -> None:
+        self.model.append_action(cache, actions, timesteps)

@@ -1,0 +1,263 @@
+"""Stage 0: Implicit Q-Learning (Kostrikov et al., 2022) - V(s), Q(s, a) and the IQL actor.
+
+D2T2 needs an approximately optimal V for eq. 4 (and VDT conditions on V(s_t)); IQL learns one
+without querying out-of-dataset actions:
+
+* V:     min_V  E[ L2^tau( min_i Q_target_i(s, a) - V(s) ) ]          (expectile regression)
+* Q:     min_Q  E[ (r + gamma (1 - done) V(s') - Q_i(s, a))^2 ]       (twin critics)
+* actor: max_pi E[ exp(beta (Q_target(s, a) - V(s))) log pi(a | s) ]  (advantage weights <= 100)
+
+with ``L2^tau(u) = |tau - 1(u < 0)| u^2`` and Polyak-averaged target critics. Each loss is one
+named method below, in the order CORL's ``iql.py`` applies them.
+
+Update budget. The three losses have three optimisers under manual optimisation, and Lightning's
+``global_step`` counts every optimiser step (Lightning issue #17958): ``Trainer(max_steps=N)``
+would stop after N/3 agent updates. This stage counts agent updates in its ``updates`` buffer
+(saved in checkpoints) and stops the fit after ``max_updates`` of them; leave the Trainer's
+``max_steps`` unset (or >= 3 * max_updates).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchmetrics import MeanMetric
+
+from d2t2.nn import MLP
+from d2t2.stages.common import StageModule, check_finite
+
+EXP_ADV_MAX = 100.0
+ACTOR_KINDS = ("gaussian", "deterministic")
+
+
+def asymmetric_l2_loss(u: torch.Tensor, expectile: float) -> torch.Tensor:
+    """Expectile regression loss ``mean(|tau - 1(u < 0)| u^2)`` (IQL eq. 5)."""
+    return torch.mean(torch.abs(expectile - (u < 0).float()) * u**2)
+
+
+class TwinQ(nn.Module):
+    """Two critics. Discrete actions: each outputs Q(s, .) for every action; continuous:
+    Q(s, a) from the concatenated input."""
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, discrete: bool, hidden_dim: int, n_hidden: int
+    ):
+        super().__init__()
+        self.discrete = discrete
+        in_dim, out_dim = (obs_dim, action_dim) if discrete else (obs_dim + action_dim, 1)
+        self.q1 = MLP(in_dim, out_dim, hidden_dim, n_hidden)
+        self.q2 = MLP(in_dim, out_dim, hidden_dim, n_hidden)
+
+    def both(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q_1(s, a), Q_2(s, a): each (B,)."""
+        if self.discrete:
+            index = actions.long()[:, None]
+            return self.q1(obs).gather(1, index)[:, 0], self.q2(obs).gather(1, index)[:, 0]
+        x = torch.cat([obs, actions.reshape(obs.shape[0], -1)], dim=-1)
+        return self.q1(x)[:, 0], self.q2(x)[:, 0]
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(*self.both(obs, actions))
+
+
+class ValueStage(StageModule):
+    """IQL on transition batches; provides ``value(observations)`` for the labels and the IQL
+    baseline policy ``act(observations)``.
+
+    Rewards are multiplied by ``reward_scale`` for training (CORL rescales locomotion rewards);
+    ``value`` and ``q_value`` undo it, so labels are in the dataset's reward units.
+    """
+
+    data_view = "transitions"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        discrete_actions: bool,
+        gamma: float = 0.99,
+        expectile: float = 0.7,
+        beta: float = 3.0,
+        tau: float = 0.005,
+        reward_scale: float = 1.0,
+        hidden_dim: int = 256,
+        n_hidden: int = 2,
+        actor: str = "gaussian",
+        lr: float = 3e-4,
+        max_updates: int | None = None,
+        grad_clip: float = 0.0,
+        obs_mean: Sequence[float] | None = None,
+        obs_std: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__(obs_dim, grad_clip, obs_mean, obs_std)
+        if actor not in ACTOR_KINDS:
+            raise ValueError(f"actor must be one of {ACTOR_KINDS}, got {actor!r}")
+        self.save_hyperparameters()
+        self.automatic_optimization = False
+        self.discrete = discrete_actions
+        self.v_net = MLP(obs_dim, 1, hidden_dim, n_hidden)
+        self.q_net = TwinQ(obs_dim, action_dim, discrete_actions, hidden_dim, n_hidden)
+        self.q_target = copy.deepcopy(self.q_net).requires_grad_(False)
+        # Discrete: logits. Continuous: tanh mean (+ a state-independent log-std, as CORL).
+        self.actor = MLP(obs_dim, action_dim, hidden_dim, n_hidden)
+        self.actor_log_std = (
+            nn.Parameter(torch.zeros(action_dim))
+            if not discrete_actions and actor == "gaussian"
+            else None
+        )
+        self.register_buffer("updates", torch.tensor(0, dtype=torch.long))
+        self.metrics = nn.ModuleDict(
+            {
+                f"{split}_{name}": MeanMetric()
+                for split in ("train", "val")
+                for name in ("v_loss", "q_loss", "actor_loss", "v_mean")
+            }
+        )
+
+    # --- networks ------------------------------------------------------------------------
+
+    def _v(self, obs_n: torch.Tensor) -> torch.Tensor:
+        return self.v_net(obs_n)[:, 0]
+
+    def _actor_dist(self, obs_n: torch.Tensor):
+        out = self.actor(obs_n)
+        if self.discrete:
+            return torch.distributions.Categorical(logits=out)
+        mean = torch.tanh(out)
+        if self.actor_log_std is None:
+            return mean
+        std = self.actor_log_std.clamp(-5.0, 2.0).exp()
+        return torch.distributions.Normal(mean, std)
+
+    @torch.no_grad()
+    def value(self, observations: torch.Tensor) -> torch.Tensor:
+        """V(s) (B,) in reward units, from raw observations (B, obs_dim)."""
+        return self._v(self.normalize_observations(observations)) / self.hparams.reward_scale
+
+    @torch.no_grad()
+    def q_value(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """min_i Q_target_i(s, a) (B,) in reward units."""
+        obs_n = self.normalize_observations(observations)
+        return self.q_target(obs_n, actions) / self.hparams.reward_scale
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor) -> torch.Tensor:
+        """The IQL policy's greedy action: argmax of the logits, or the (tanh) mean."""
+        dist = self._actor_dist(self.normalize_observations(observations))
+        if self.discrete:
+            return dist.probs.argmax(-1)
+        return dist if isinstance(dist, torch.Tensor) else dist.mean
+
+    # --- losses (IQL) --------------------------------------------------------------------
+
+    def _unpack(self, batch):
+        obs_n = self.normalize_observations(batch["observations"])
+        next_n = self.normalize_observations(batch["next_observations"])
+        rewards = batch["rewards"] * self.hparams.reward_scale
+        return obs_n, batch["actions"], rewards, next_n, batch["terminals"].float()
+
+    def _v_loss(self, obs_n, actions) -> tuple[torch.Tensor, torch.Tensor]:
+        """Expectile regression of V towards the target critics; returns (loss, advantage)."""
+        with torch.no_grad():
+            target_q = self.q_target(obs_n, actions)
+        adv = target_q - self._v(obs_n)
+        return asymmetric_l2_loss(adv, self.hparams.expectile), adv
+
+    def _q_loss(self, next_v, obs_n, actions, rewards, terminals) -> torch.Tensor:
+        """TD regression of both critics to r + gamma (1 - done) V(s')."""
+        targets = rewards + (1.0 - terminals) * self.hparams.gamma * next_v
+        q1, q2 = self.q_net.both(obs_n, actions)
+        return (F.mse_loss(q1, targets) + F.mse_loss(q2, targets)) / 2
+
+    def _actor_loss(self, adv, obs_n, actions) -> torch.Tensor:
+        """Advantage-weighted regression: weights exp(beta * A), clamped at 100."""
+        weights = torch.exp(self.hparams.beta * adv.detach()).clamp(max=EXP_ADV_MAX)
+        dist = self._actor_dist(obs_n)
+        if isinstance(dist, torch.Tensor):  # deterministic actor: weighted squared error
+            bc = ((dist - actions.reshape(dist.shape)) ** 2).sum(-1)
+        elif self.discrete:
+            bc = -dist.log_prob(actions.long())
+        else:
+            bc = -dist.log_prob(actions.reshape(dist.mean.shape)).sum(-1)
+        return torch.mean(weights * bc)
+
+    def _step(self, optimizer, loss: torch.Tensor, what: str) -> None:
+        # Before the step: a NaN never reaches the weights. Reported in agent updates.
+        check_finite(loss, f"ValueStage {what}", int(self.updates))
+        optimizer.zero_grad(set_to_none=True)
+        self.manual_backward(loss)
+        if self.grad_clip > 0:
+            self.clip_gradients(optimizer, self.grad_clip, "norm")
+        optimizer.step()
+
+    def _update_v(self, opt, obs_n, actions) -> tuple[torch.Tensor, torch.Tensor]:
+        loss, adv = self._v_loss(obs_n, actions)
+        self._step(opt, loss, "v_loss")
+        return loss, adv
+
+    def _update_q(self, opt, next_v, obs_n, actions, rewards, terminals) -> torch.Tensor:
+        loss = self._q_loss(next_v, obs_n, actions, rewards, terminals)
+        self._step(opt, loss, "q_loss")
+        # Polyak averaging of the target critics: theta' <- (1 - tau) theta' + tau theta.
+        with torch.no_grad():
+            for target, online in zip(
+                self.q_target.parameters(), self.q_net.parameters(), strict=True
+            ):
+                target.lerp_(online, self.hparams.tau)
+        return loss
+
+    def _update_actor(self, opt, adv, obs_n, actions) -> torch.Tensor:
+        loss = self._actor_loss(adv, obs_n, actions)
+        self._step(opt, loss, "actor_loss")
+        return loss
+
+    # --- Lightning hooks -----------------------------------------------------------------
+
+    def training_step(self, batch, batch_idx):
+        opt_v, opt_q, opt_actor = self.optimizers()
+        obs_n, actions, rewards, next_n, terminals = self._unpack(batch)
+        with torch.no_grad():
+            next_v = self._v(next_n)  # before V moves, as in CORL
+        v_loss, adv = self._update_v(opt_v, obs_n, actions)
+        q_loss = self._update_q(opt_q, next_v, obs_n, actions, rewards, terminals)
+        actor_loss = self._update_actor(opt_actor, adv, obs_n, actions)
+        self.updates += 1
+        self._log("train", obs_n, v_loss=v_loss, q_loss=q_loss, actor_loss=actor_loss)
+        if self.hparams.max_updates is not None and self.updates >= self.hparams.max_updates:
+            self.trainer.should_stop = True
+
+    def validation_step(self, batch, batch_idx):
+        obs_n, actions, rewards, next_n, terminals = self._unpack(batch)
+        next_v = self._v(next_n)
+        v_loss, adv = self._v_loss(obs_n, actions)
+        q_loss = self._q_loss(next_v, obs_n, actions, rewards, terminals)
+        actor_loss = self._actor_loss(adv, obs_n, actions)
+        self._log("val", obs_n, v_loss=v_loss, q_loss=q_loss, actor_loss=actor_loss)
+
+    def _log(self, split: str, obs_n: torch.Tensor, **losses: torch.Tensor) -> None:
+        values = dict(losses, v_mean=self._v(obs_n).mean() / self.hparams.reward_scale)
+        for name, value in values.items():
+            self.log_metric(split, name, value, prog_bar=name == "v_loss")
+        if split == "train":
+            self.log(
+                "train/updates", self.updates.float(), on_step=False, on_epoch=True, reduce_fx="max"
+            )
+
+    def predict_step(self, batch, batch_idx):
+        """V(s_t) of a transition batch: the ``value`` label column."""
+        return self.value(batch["observations"])
+
+    def configure_optimizers(self):
+        lr = self.hparams.lr
+        actor_params = list(self.actor.parameters())
+        if self.actor_log_std is not None:
+            actor_params.append(self.actor_log_std)
+        return [
+            torch.optim.Adam(self.v_net.parameters(), lr=lr),
+            torch.optim.Adam(self.q_net.parameters(), lr=lr),
+            torch.optim.Adam(actor_params, lr=lr),
+        ]

@@ -1,0 +1,150 @@
+"""`d2t2 run`: every experiment runs end to end (smoke), stages are cached and resumed."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from d2t2.bundle import load_bundle
+from d2t2.cli import main
+from d2t2.config import METHODS
+from d2t2.pipeline import BUNDLE_MODULES, run_pipeline
+
+TASKS = ("frozenlake", "tailgate", "gambling", "pointmaze")
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("task", TASKS)
+def test_every_experiment_runs_in_smoke_mode(task, method, tmp_path):
+    if task == "pointmaze":
+        pytest.importorskip("gymnasium_robotics")
+    result = run_pipeline(f"{task}-{method}", smoke=True, home=tmp_path, progress=False)
+    assert list(result.stages) == list(METHODS[method])
+    assert all(not r.cached for r in result.stages.values())
+    bundle = load_bundle(result.bundle_path)
+    assert set(bundle.modules) == set(BUNDLE_MODULES[method])
+    assert bundle.manifest["method"] == method
+    assert bundle.manifest["dataset"]["digest"] == result.dataset_digest
+    assert not any(p.suffix in (".pt", ".ckpt", ".pkl") for p in result.bundle_path.iterdir())
+
+
+def test_rerun_reuses_stages_and_a_policy_change_retrains_only_the_policy(tmp_path):
+    first = run_pipeline("gambling-d2t2-n", smoke=True, home=tmp_path, progress=False)
+    again = run_pipeline("gambling-d2t2-n", smoke=True, home=tmp_path, progress=False)
+    assert all(r.cached for r in again.stages.values())
+    assert {n: r.key for n, r in again.stages.items()} == {
+        n: r.key for n, r in first.stages.items()
+    }
+    changed = run_pipeline(
+        "gambling-d2t2-n",
+        ["stages.policy.params.n_layer=1"],
+        smoke=True,
+        home=tmp_path,
+        progress=False,
+    )
+    assert changed.stages["value"].cached and changed.stages["guidance"].cached
+    assert not changed.stages["policy"].cached
+    # a new gamma changes the steering targets, so the guidance model retrains; the value stays
+    regamma = run_pipeline(
+        "gambling-d2t2-n", ["gamma=0.7"], smoke=True, home=tmp_path, progress=False
+    )
+    assert regamma.stages["value"].cached
+    # (the guidance stage's key does not see gamma: its labels do; see test below)
+
+
+def test_guidance_stage_cache_follows_the_steering_targets(tmp_path):
+    """Eq. 4's gamma decides which future state is the target: the value stage is shared, and
+    the guidance stage is retrained exactly when its targets change."""
+    budget = "stages.value.trainer.max_steps=300"
+    a = run_pipeline(
+        "frozenlake-d2t2-n", [budget, "gamma=0.3"], smoke=True, home=tmp_path, progress=False
+    )
+    b = run_pipeline(
+        "frozenlake-d2t2-n", [budget, "gamma=0.99"], smoke=True, home=tmp_path, progress=False
+    )
+    assert a.stages["value"].key == b.stages["value"].key and b.stages["value"].cached
+
+    def targets(result):
+        with np.load(result.stages["guidance"].directory / "input_labels.npz") as z:
+            return z["guidance_target"]
+
+    same_targets = np.array_equal(targets(a), targets(b))
+    assert not same_targets  # a trained V rises or falls along the episode: gamma matters
+    assert a.stages["guidance"].key != b.stages["guidance"].key
+
+
+def test_interrupted_stage_resumes_from_last_checkpoint(tmp_path, monkeypatch):
+    from d2t2.stages import PolicyStage
+
+    original = PolicyStage.training_step
+    calls = {"n": 0}
+
+    def failing(self, batch, batch_idx):
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise RuntimeError("simulated crash")
+        return original(self, batch, batch_idx)
+
+    monkeypatch.setattr(PolicyStage, "training_step", failing)
+    overrides = ["stages.policy.trainer.max_steps=8"]
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
+    stage_dirs = list((tmp_path / "stages" / "policy").iterdir())
+    assert len(stage_dirs) == 1 and (stage_dirs[0] / "checkpoints" / "last.ckpt").is_file()
+    assert not (stage_dirs[0] / "done.json").exists()
+
+    monkeypatch.setattr(PolicyStage, "training_step", original)
+    starts = []
+    monkeypatch.setattr(
+        PolicyStage, "on_train_start", lambda self: starts.append(self.trainer.global_step)
+    )
+    result = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
+    assert starts == [6]  # checkpoints every 2 steps: the crash at step 7 resumes from step 6
+    assert json.loads((result.stages["policy"].directory / "done.json").read_text())["steps"] == 8
+
+
+def test_value_stage_budget_counts_whole_updates(tmp_path):
+    result = run_pipeline(
+        "gambling-iql",
+        ["stages.value.trainer.max_steps=5"],
+        smoke=True,
+        home=tmp_path,
+        progress=False,
+    )
+    assert int(result.stages["value"].module.updates) == 5
+
+
+def test_pipeline_labels_feed_the_next_stage(tmp_path):
+    from d2t2.data import load_trajectories
+
+    result = run_pipeline("frozenlake-d2t2", smoke=True, home=tmp_path, progress=False)
+    store = load_trajectories(result.dataset_id)
+    with np.load(result.stages["value"].directory / "labels.npz") as labels:
+        assert labels["value"].shape == (store.num_steps,)
+        assert labels["final_value"].shape == (store.num_episodes,)
+    with np.load(result.stages["policy"].directory / "input_labels.npz") as inputs:
+        assert {"value", "guidance_target", "guidance", "latent"} <= set(inputs.files)
+        latent_dim = result.config["stages"]["latent"]["params"]["latent_dim"]
+        assert inputs["latent"].shape == (store.num_steps, latent_dim)
+        assert inputs["guidance_target"].shape == (store.num_steps, store.obs_dim)
+
+
+def test_run_cli_and_fit_cli_retrain_a_stage(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("D2T2_HOME", str(tmp_path / "home"))
+    assert main(["run", "gambling-vdt", "--smoke", "--no-progress", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summary["stages"]) == {"value", "policy"}
+    fit_yaml = f"{summary['stages']['policy']['directory']}/fit.yaml"
+    assert main(["fit", "--config", fit_yaml, "--trainer.max_steps", "2"]) == 0
+    assert main(["run", "no-such-experiment"]) == 2
+    assert "no-such-experiment" in capsys.readouterr().err
+
+
+def test_fit_refuses_a_model_outside_the_registry(tmp_path, capsys):
+    config = tmp_path / "evil.yaml"
+    config.write_text("model:\n  class_path: os.system\n")
+    assert main(["fit", "--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert "os.system" in err and "not a d2t2 stage" in err
