@@ -87,7 +87,9 @@ def _configs_show(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from d2t2.pipeline import run_pipeline
+    from d2t2.tracking import check_reachable
 
+    check_reachable()  # an unreachable tracking server fails now, not after training
     result = run_pipeline(
         args.experiment, args.overrides, smoke=args.smoke, progress=not args.no_progress
     )
@@ -102,6 +104,12 @@ def _run(args: argparse.Namespace) -> int:
         },
         "bundle": str(result.bundle_path),
     }
+    tracked = result.tracking
+    registered = tracked.registered if tracked else None
+    if tracked:
+        summary["mlflow"] = {"tracking_uri": tracked.uri, "run_id": tracked.run_id}
+    if registered:
+        summary["registered_model"] = {"name": registered.name, "version": registered.version}
     if args.json:
         print_json_last(summary)
     else:
@@ -109,6 +117,10 @@ def _run(args: argparse.Namespace) -> int:
             state = "cached" if r.cached else "trained"
             print(f"stage {name:<9} {state:<8} {r.directory}")
         print(f"bundle {result.bundle_path}")
+        if tracked:
+            print(f"mlflow run {tracked.run_id} at {tracked.uri}")
+        if registered:
+            print(f"registered model {registered.name} version {registered.version}")
     return 0
 
 
@@ -116,6 +128,59 @@ def _evaluate(args: argparse.Namespace) -> int:
     from d2t2.evaluation.command import run
 
     return run(args)
+
+
+def _models_list(args: argparse.Namespace) -> int:
+    from d2t2.tracking import list_versions
+
+    versions = list_versions(args.model)
+    if args.json:
+        print_json_last([vars(v) for v in versions])
+        return 0
+    if not versions:
+        print("no registered d2t2 models (`d2t2 run EXPERIMENT` registers one)")
+    for v in versions:
+        evaluations = []
+        for key, status in sorted(v.tags.items()):
+            if key.startswith("d2t2.eval.") and key.endswith(".status"):
+                score = v.tags.get(key.removesuffix("status") + "return_mean")
+                evaluations.append(
+                    f"{key.split('.')[2]} {status}" + (f" return_mean={score}" if score else "")
+                )
+        aliases = ",".join(v.aliases) or "-"
+        experiment = v.tags.get("d2t2.experiment", "?")
+        evaluated = "; ".join(evaluations) or "not evaluated"
+        print(f"{v.name:<24} v{v.version:<4} {aliases:<14} {experiment:<20} {evaluated}")
+    return 0
+
+
+def _models_promote(args: argparse.Namespace) -> int:
+    from d2t2.tracking import promote
+
+    promote(args.name, args.version, args.alias)
+    print(f"{args.name}@{args.alias} -> version {args.version}")
+    return 0
+
+
+def _worker(args: argparse.Namespace) -> int:
+    from d2t2.worker import run_worker, summary
+
+    outcomes = run_worker(
+        model=args.model,
+        alias=args.alias,
+        all_versions=args.all_versions,
+        poll=args.poll,
+        episodes=args.episodes,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        promote_best=args.promote_best,
+        metric=args.metric,
+        progress=not args.no_progress,
+        echo=(lambda line: print(line, file=sys.stderr)) if args.json else print,
+    )
+    if args.json:
+        print_json_last(summary(outcomes))
+    return 0
 
 
 # --- parser ---------------------------------------------------------------------------------
@@ -242,6 +307,69 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     ev.set_defaults(handler=_evaluate)
+
+    models = commands.add_parser(
+        "models", help="list registered policies, point an alias at a version"
+    )
+    models_commands = models.add_subparsers(dest="models_command", metavar="MODELS_COMMAND")
+    models_commands.required = True
+    mlist = models_commands.add_parser(
+        "list",
+        help="versions of the registered d2t2 models, their aliases and evaluations",
+        description="Registry at $MLFLOW_TRACKING_URI (default sqlite:///mlflow.db).",
+    )
+    mlist.add_argument("--model", default=None, metavar="NAME", help="only this model")
+    mlist.add_argument("--json", action="store_true", help="print one JSON list as the last line")
+    mlist.set_defaults(handler=_models_list)
+    mpromote = models_commands.add_parser(
+        "promote", help="point ALIAS of model NAME at VERSION (models:/NAME@ALIAS)"
+    )
+    mpromote.add_argument("name", metavar="NAME")
+    mpromote.add_argument("version", metavar="VERSION")
+    mpromote.add_argument("alias", metavar="ALIAS", help="e.g. champion")
+    mpromote.set_defaults(handler=_models_promote)
+
+    worker = commands.add_parser(
+        "worker",
+        help="evaluate registered model versions that have no result yet",
+        description=(
+            "Evaluate the versions of registered d2t2 models that have no result under the "
+            "evaluation settings (episodes, parallel envs, seed; unset ones follow each "
+            "version's training config), log one evaluation run per version and settings, and "
+            "tag the version with the headline metrics. Reruns evaluate nothing new; a worker "
+            "killed mid-evaluation is redone by the next one. See docs/tracking.md."
+        ),
+    )
+    worker.add_argument("--model", default=None, metavar="NAME", help="default: every d2t2 model")
+    which = worker.add_mutually_exclusive_group()
+    which.add_argument(
+        "--alias", default=None, metavar="A", help="only the version A points at (fixed at start)"
+    )
+    which.add_argument(
+        "--all-versions", action="store_true", help="every version (default: the latest)"
+    )
+    when = worker.add_mutually_exclusive_group()
+    when.add_argument("--once", action="store_true", help="one pass, then exit (the default)")
+    when.add_argument(
+        "--poll", type=float, default=None, metavar="SECONDS", help="a pass every SECONDS"
+    )
+    worker.add_argument("--episodes", type=int, default=None, metavar="N")
+    worker.add_argument("--num-envs", type=int, default=None, metavar="M", help="parallel envs")
+    worker.add_argument("--seed", type=int, default=None, metavar="S")
+    worker.add_argument(
+        "--promote-best",
+        default=None,
+        metavar="ALIAS",
+        help="after each pass, point ALIAS at each model's best evaluated version",
+    )
+    worker.add_argument(
+        "--metric",
+        default="return_mean",
+        help="what --promote-best maximises (a leading '-' minimises, e.g. -crash_rate)",
+    )
+    worker.add_argument("--no-progress", action="store_true", help="no progress bars")
+    worker.add_argument("--json", action="store_true", help="print one JSON list as the last line")
+    worker.set_defaults(handler=_worker)
 
     return parser
 

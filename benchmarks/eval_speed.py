@@ -1,0 +1,260 @@
+"""Evaluation speed: the batched KV-cached engine against an official-DT-style loop (issue 5).
+
+    python benchmarks/eval_speed.py [--episodes 100] [--num-envs 10,100] [--naive-episodes N] [--json]
+
+For each task (Hopper-v5 and d2t2/Tailgate-v0) an untrained DT-sized policy (PolicyStage,
+3 layers, 128 dims, 1 head, context 20, return-to-go conditioning) is rolled out three ways:
+
+* ``ours``: :func:`d2t2.evaluation.rollout.run_episodes` - ``num_envs`` sub-envs of a
+  SyncVectorEnv, the policy batched over them, one KV-cached step per env step;
+* ``naive``: what official DT evaluation does - one env at a time, batch 1, and every step a
+  full forward over the last K = 20 steps (left-padded, masked), no cache;
+* ``env_only``: the same vector env and episode schedule stepped with a fixed zero action.
+
+Episodes end at different lengths under different actions, so every figure is also reported
+per env step, and the ratios compare time per env step: ``speedup_vs_naive`` =
+naive s/step / ours s/step (target >= 20), ``overhead_vs_env_only`` = ours s/step / env-only
+s/step (target <= 2). All three run on one torch thread (faster for every variant on a shared
+2-core machine; see ``d2t2.evaluation.rollout.one_thread``). ``--naive-episodes`` times the
+naive loop on fewer episodes (it is the slow one); its per-step time is what the ratio uses.
+
+Prints a table, writes ``benchmarks/results/eval_speed.json``, and with ``--json`` prints the
+JSON object as the last line; its top-level ``speedup_vs_naive`` / ``overhead_vs_env_only`` are
+Hopper's with the largest ``--num-envs`` (every row is under ``tasks``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+TASKS = {
+    # env id: (obs_dim, act_dim, return_scale, rtg target, max_timestep)
+    "Hopper-v5": (11, 3, 1000.0, 3600.0, 1000),
+    "d2t2/Tailgate-v0": (4, 1, 1.0, 1.0, 41),
+}
+
+
+def make_policy(obs_dim, act_dim, return_scale, max_timestep, context):
+    from d2t2.stages import PolicyStage
+
+    torch.manual_seed(0)
+    policy = PolicyStage(
+        obs_dim,
+        act_dim,
+        False,
+        conditioning="rtg",
+        context_length=context,
+        n_embd=128,
+        n_layer=3,
+        n_head=1,
+        max_timestep=max_timestep,
+        return_scale=return_scale,
+    )
+    return policy.eval()
+
+
+def time_ours(policy, env_id, episodes, num_envs, target):
+    from d2t2.evaluation.policies import TransformerActor
+    from d2t2.evaluation.rollout import (
+        ActionAdapter,
+        ObservationAdapter,
+        make_env_fn,
+        make_vector_env,
+        run_episodes,
+    )
+
+    make = make_env_fn(env_id, {}, None)
+    envs = make_vector_env(make, num_envs)
+    space = envs.single_observation_space
+    obs_dim = int(np.prod(space.shape))
+    act_dim = int(np.prod(envs.single_action_space.shape))
+    actor = TransformerActor(policy, num_envs, rtg_target=target)
+    start = time.perf_counter()
+    records = run_episodes(
+        envs,
+        actor,
+        ObservationAdapter(space, None, obs_dim),
+        ActionAdapter(envs.single_action_space, False, act_dim),
+        episodes=episodes,
+        seed=0,
+    )
+    elapsed = time.perf_counter() - start
+    envs.close()
+    return elapsed, sum(r.length for r in records)
+
+
+def time_env_only(env_id, episodes, num_envs):
+    """The same schedule as the engine (DISABLED autoreset, per-episode seeds), zero actions."""
+    from d2t2.evaluation.rollout import episode_seed, make_env_fn, make_vector_env
+
+    envs = make_vector_env(make_env_fn(env_id, {}, None), num_envs)
+    action = np.zeros((num_envs, *envs.single_action_space.shape), dtype=np.float32)
+    start = time.perf_counter()
+    envs.reset(seed=[episode_seed(0, i) for i in range(num_envs)])
+    started, finished, steps = num_envs, 0, 0
+    active = np.ones(num_envs, dtype=bool)
+    while finished < episodes:
+        _, _, terminated, truncated, _ = envs.step(action)
+        steps += int(active.sum())
+        done = terminated | truncated
+        if done.any():
+            finished += int((done & active).sum())
+            seeds = [None] * num_envs
+            for i in np.flatnonzero(done):
+                active[i] = started < episodes
+                seeds[i] = episode_seed(0, started if active[i] else i)
+                started += int(active[i])
+            envs.reset(seed=seeds, options={"reset_mask": done})
+    elapsed = time.perf_counter() - start
+    envs.close()
+    return elapsed, steps
+
+
+def time_naive(policy, env_id, episodes, context, target):
+    """Official DT evaluation: one env, batch 1, the last K steps recomputed every step (the
+    same episode seeds as the engine)."""
+    from d2t2.evaluation.rollout import episode_seed
+
+    env = gym.make(env_id)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+    steps = 0
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=episode_seed(0, episode))
+            states = [np.asarray(obs, dtype=np.float32)]
+            actions: list[np.ndarray] = []
+            rtg = [target]
+            done = False
+            while not done:
+                t = len(states)
+                lo = max(0, t - context)
+                pad = context - (t - lo)
+                s = np.zeros((context, obs_dim), np.float32)
+                s[pad:] = np.array(states[lo:])
+                a = np.zeros((context, act_dim), np.float32)
+                if actions[lo:]:
+                    a[pad : pad + len(actions[lo:])] = np.array(actions[lo:])
+                r = np.zeros(context, np.float32)
+                r[pad:] = rtg[lo:]
+                ts = np.zeros(context, np.int64)
+                ts[pad:] = np.arange(lo, t)
+                mask = np.zeros(context, bool)
+                mask[pad:] = True
+                batch = {
+                    "observations": torch.from_numpy(s)[None],
+                    "actions": torch.from_numpy(a)[None],
+                    "returns_to_go": torch.from_numpy(r)[None],
+                    "timesteps": torch.from_numpy(ts)[None],
+                    "mask": torch.from_numpy(mask)[None],
+                }
+                action = policy.predict_action(batch)[0].numpy()
+                obs, reward, terminated, truncated, _ = env.step(action)
+                steps += 1
+                done = terminated or truncated
+                actions.append(action)
+                states.append(np.asarray(obs, dtype=np.float32))
+                rtg.append(rtg[-1] - float(reward))
+    elapsed = time.perf_counter() - start
+    env.close()
+    return elapsed, steps
+
+
+def bench_task(env_id, args) -> list[dict]:
+    """One row per ``num_envs`` setting; the naive loop (batch 1 by definition) runs once."""
+    from d2t2.evaluation.rollout import one_thread
+
+    obs_dim, act_dim, scale, target, max_t = TASKS[env_id]
+    policy = make_policy(obs_dim, act_dim, scale, max_t, args.context)
+    naive_eps = args.naive_episodes or args.episodes
+    rows = []
+    with one_thread():
+        time_ours(policy, env_id, 10, 10, target)  # warm up allocator and imports
+        naive_s, naive_steps = time_naive(policy, env_id, naive_eps, args.context, target)
+        for num_envs in args.num_envs:
+            ours_s, ours_steps = time_ours(policy, env_id, args.episodes, num_envs, target)
+            env_s, env_steps = time_env_only(env_id, args.episodes, num_envs)
+            ours, env_only = ours_s / ours_steps, env_s / env_steps
+            naive = naive_s / naive_steps
+            rows.append(
+                {
+                    "env": env_id,
+                    "episodes": args.episodes,
+                    "num_envs": num_envs,
+                    "context": args.context,
+                    "naive_episodes": naive_eps,
+                    "ours_s": ours_s,
+                    "ours_steps": ours_steps,
+                    "env_only_s": env_s,
+                    "env_only_steps": env_steps,
+                    "naive_s": naive_s,
+                    "naive_steps": naive_steps,
+                    "ours_us_per_step": 1e6 * ours,
+                    "env_only_us_per_step": 1e6 * env_only,
+                    "naive_us_per_step": 1e6 * naive,
+                    "speedup_vs_naive": naive / ours,
+                    "overhead_vs_env_only": ours / env_only,
+                }
+            )
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument(
+        "--num-envs",
+        type=lambda text: [int(x) for x in text.split(",")],
+        default=[10, 100],
+        help="comma-separated sub-env counts, one row each (default 10,100)",
+    )
+    parser.add_argument("--context", type=int, default=20)
+    parser.add_argument("--naive-episodes", type=int, default=None)
+    parser.add_argument("--tasks", default=",".join(TASKS))
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--out", default="benchmarks/results/eval_speed.json")
+    args = parser.parse_args()
+
+    import d2t2  # noqa: F401  (registers the d2t2/ environments)
+
+    rows = [row for env_id in args.tasks.split(",") for row in bench_task(env_id, args)]
+    print(
+        f"{'env':<18} {'envs':>5} {'steps':>7} {'ours us/step':>13} {'env-only':>9} {'naive':>9} "
+        f"{'speedup':>8} {'overhead':>9}"
+    )
+    for r in rows:
+        print(
+            f"{r['env']:<18} {r['num_envs']:>5} {r['ours_steps']:>7} {r['ours_us_per_step']:>13.1f} "
+            f"{r['env_only_us_per_step']:>9.1f} {r['naive_us_per_step']:>9.1f} "
+            f"{r['speedup_vs_naive']:>7.1f}x {r['overhead_vs_env_only']:>8.2f}x"
+        )
+    # Headline: the first task (Hopper) with the largest batch of sub-envs.
+    head = max((r for r in rows if r["env"] == rows[0]["env"]), key=lambda r: r["num_envs"])
+    result = {
+        "headline": {"env": head["env"], "num_envs": head["num_envs"]},
+        "speedup_vs_naive": head["speedup_vs_naive"],
+        "overhead_vs_env_only": head["overhead_vs_env_only"],
+        "tasks": rows,
+        "torch": torch.__version__,
+        "torch_threads": 1,
+        "machine": platform.machine(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

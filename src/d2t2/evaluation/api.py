@@ -1,0 +1,264 @@
+"""``evaluate_bundle``: a policy bundle + an environment -> metrics, episodes, plots.
+
+The conditioning of return-conditioned policies (method ``dt``) is chosen here:
+
+* ``rtg_target`` given: that target (``conditioning["mode"] = "target"``);
+* else a target grid (``rtg_grid``, or the bundle config's ``evaluation.rtg_targets``): every
+  target is evaluated on the same episode seeds and the best mean return wins: the paper's
+  DT(t), *tuned on the evaluation environment itself* (an optimistic protocol, reported as
+  such: ``mode = "dt(t)"``, the grid's scores in :attr:`EvaluationResult.grid`);
+* else DT(m): the dataset's top episode return (manifest ``dataset.return_max``).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from d2t2.errors import ConfigError, ModelError
+
+#: Bumped when the engine's semantics change, so old and new results never share a hash.
+ENGINE_VERSION = 1
+
+
+@dataclass
+class EvaluationResult:
+    metrics: dict[str, float]
+    episodes: list[dict[str, Any]]
+    config: dict[str, Any]
+    config_hash: str
+    #: DT(t) only: [{"target", "return_mean", "return_se"}] for every target of the grid
+    grid: list[dict[str, float]] = field(default_factory=list)
+    #: per-episode flat observations (T+1, obs_dim) and D2T2 guidance (T, obs_dim), for plots
+    traces: list[dict[str, Any]] = field(default_factory=list, repr=False)
+    #: task facts the plots need (FrozenLake map rows, obs layout)
+    task: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "metrics": self.metrics,
+            "config": self.config,
+            "config_hash": self.config_hash,
+            "grid": self.grid,
+        }
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    """First 12 hex digits of SHA-256 over the canonical JSON of the config."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _load(bundle_or_path):
+    from d2t2.bundle import Bundle, load_bundle
+
+    if isinstance(bundle_or_path, Bundle):
+        return bundle_or_path
+    return load_bundle(bundle_or_path)
+
+
+def _conditioning(bundle, rtg_target, rtg_grid) -> dict[str, Any]:
+    """What conditions the policy: see the module docstring."""
+    policy = bundle.modules.get("policy")
+    kind = "actor" if policy is None else policy.conditioning
+    if kind != "rtg":
+        return {"kind": kind}
+    if rtg_target is not None:
+        return {"kind": "rtg", "mode": "target", "targets": [float(rtg_target)]}
+    grid = rtg_grid
+    if grid is None:
+        grid = (bundle.manifest.get("config") or {}).get("evaluation", {}).get("rtg_targets")
+    if grid:
+        return {"kind": "rtg", "mode": "dt(t)", "targets": [float(x) for x in grid]}
+    top = (bundle.manifest.get("dataset") or {}).get("return_max")
+    if top is None or not math.isfinite(float(top)):
+        raise ModelError(
+            f"{bundle.path}: DT(m) needs the dataset's top return (manifest dataset.return_max); "
+            "pass rtg_target or rtg_grid"
+        )
+    return {"kind": "rtg", "mode": "dt(m)", "targets": [float(top)]}
+
+
+def _env_settings(bundle, env_id, env_kwargs) -> tuple[str, dict[str, Any], int | None]:
+    env = bundle.env or {}
+    same = env_id is None or env_id == env.get("id")
+    resolved_id = env.get("id") if env_id is None else env_id
+    if not resolved_id:
+        raise ModelError(f"{bundle.path}: the manifest names no env id; pass env_id")
+    kwargs = {**(env.get("kwargs") or {}), **(env_kwargs or {})} if same else dict(env_kwargs or {})
+    return resolved_id, kwargs, env.get("max_episode_steps") if same else None
+
+
+def evaluate_bundle(
+    bundle_or_path,
+    *,
+    episodes: int = 100,
+    num_envs: int = 10,
+    seed: int = 0,
+    env_id: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    rtg_target: float | None = None,
+    rtg_grid: Sequence[float] | None = None,
+    progress: bool = True,
+) -> EvaluationResult:
+    """Roll the bundle's policy out for exactly ``episodes`` episodes on ``num_envs`` parallel
+    sub-environments of its env (or ``env_id``), seeded from ``seed``; see docs/evaluation.md."""
+    from d2t2.evaluation.metrics import compute_metrics, episode_records, frozenlake_optimum
+    from d2t2.evaluation.policies import action_spec_of, make_actor, obs_dim_of
+    from d2t2.evaluation.rollout import (
+        ActionAdapter,
+        ObservationAdapter,
+        make_env_fn,
+        make_vector_env,
+        run_episodes,
+    )
+
+    if int(episodes) < 1 or int(num_envs) < 1:
+        raise ConfigError(f"episodes and num_envs must be >= 1, got {episodes} and {num_envs}")
+    episodes, seed = int(episodes), int(seed)
+    num_envs = min(int(num_envs), episodes)
+    bundle = _load(bundle_or_path)
+    resolved_id, kwargs, max_steps = _env_settings(bundle, env_id, env_kwargs)
+    conditioning = _conditioning(bundle, rtg_target, rtg_grid)
+    config = {
+        "engine": ENGINE_VERSION,
+        "episodes": episodes,
+        "num_envs": num_envs,
+        "seed": seed,
+        "env_id": resolved_id,
+        "env_kwargs": kwargs,
+        "max_episode_steps": max_steps,
+        "conditioning": conditioning,
+    }
+
+    make = make_env_fn(resolved_id, kwargs, max_steps)
+    probe = make()
+    optimum = frozenlake_optimum(probe)
+    obs_adapter = ObservationAdapter(
+        probe.observation_space, bundle.manifest.get("obs_layout"), obs_dim_of(bundle)
+    )
+    act_adapter = ActionAdapter(probe.action_space, *action_spec_of(bundle))
+    probe.close()
+
+    targets = conditioning.get("targets", [None])
+    runs = []
+    with _progress(progress, episodes * len(targets)) as advance:
+        envs = make_vector_env(make, num_envs)
+        try:
+            for target in targets:
+                actor = make_actor(bundle, num_envs, rtg_target=target)
+                records = run_episodes(
+                    envs,
+                    actor,
+                    obs_adapter,
+                    act_adapter,
+                    episodes=episodes,
+                    seed=seed,
+                    on_episode=lambda _rec: advance(),
+                )
+                runs.append((target, records))
+        finally:
+            envs.close()
+
+    dataset = bundle.manifest.get("dataset") or {}
+    scored = [
+        (
+            target,
+            records,
+            compute_metrics(
+                resolved_id,
+                records,
+                ref_min=dataset.get("ref_min_score"),
+                ref_max=dataset.get("ref_max_score"),
+                optimal_success=optimum[0] if optimum else None,
+            ),
+        )
+        for target, records in runs
+    ]
+    # DT(t): the best mean return over the grid (the first on ties).
+    best = max(range(len(scored)), key=lambda i: (scored[i][2]["return_mean"], -i))
+    target, records, metrics = scored[best]
+    grid = []
+    if conditioning.get("mode") == "dt(t)":
+        grid = [
+            {"target": t, "return_mean": m["return_mean"], "return_se": m["return_se"]}
+            for t, _, m in scored
+        ]
+    if target is not None:
+        metrics["rtg_target"] = float(target)
+    task = {"obs_layout": bundle.manifest.get("obs_layout"), "method": bundle.method}
+    if optimum:
+        task["frozenlake_map"] = optimum[1]
+    rows = episode_records(resolved_id, records)
+    traces = [
+        {"observations": r.observations, "guidance": r.guidance, "outcome": e["outcome"]}
+        for r, e in zip(records, rows, strict=True)
+    ]
+    return EvaluationResult(
+        metrics=metrics,
+        episodes=rows,
+        config=config,
+        config_hash=config_hash(config),
+        grid=grid,
+        traces=traces,
+        task=task,
+    )
+
+
+class _progress:
+    """A rich progress bar over finished episodes (a no-op when disabled)."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.enabled, self.total = enabled, total
+        self.bar = None
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+        self.bar = Progress(
+            "evaluating", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
+        )
+        self.bar.start()
+        task = self.bar.add_task("episodes", total=self.total)
+        return lambda: self.bar.advance(task)
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def write_results(
+    result: EvaluationResult, out_dir: str | os.PathLike[str], plots: bool = True
+) -> dict[str, Path]:
+    """Write metrics.json, episodes.json, episodes.csv and (``plots``) the PNG plots into
+    ``out_dir``; returns name -> path of everything written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    written["metrics"] = out / "metrics.json"
+    written["metrics"].write_text(json.dumps(result.to_json(), indent=2, sort_keys=True) + "\n")
+    written["episodes"] = out / "episodes.json"
+    written["episodes"].write_text(json.dumps(result.episodes, indent=2) + "\n")
+    written["episodes_csv"] = out / "episodes.csv"
+    columns = ["episode", "seed", "return", "length", "terminated", "outcome"]
+    with written["episodes_csv"].open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(result.episodes)
+    if plots:
+        from d2t2.evaluation.plots import write_plots
+
+        written.update(write_plots(result, out))
+    return written
+
+
+__all__ = ["ENGINE_VERSION", "EvaluationResult", "config_hash", "evaluate_bundle", "write_results"]

@@ -1,0 +1,110 @@
+"""The numbers users read off an evaluation, from per-episode records.
+
+=========================  =====================================================================
+metric                     definition
+=========================  =====================================================================
+``return_mean``, ``_se``   mean undiscounted episode return; standard error = sample std
+                           (ddof 1) / sqrt(n), 0 for a single episode
+``length_mean``            mean episode length (steps)
+``normalized_score_mean``  D4RL's ``100 * (R - ref_min) / (ref_max - ref_min)``, per episode, with
+ (+ ``_se``)               the dataset's reference scores; only when both exist and differ
+``success_rate``           share of ``success`` outcomes (FrozenLake, Gambling, mazes)
+``crash_rate``             share of ``crash`` outcomes (Tailgate)
+``pct_optimal``            FrozenLake: ``100 * success_rate / P*``, with P* the exact optimal
+ (+ ``optimal_success``)   success probability within the time limit (value iteration on the
+                           env's map and p, :func:`d2t2.envs.frozenlake.optimal_success_probability`)
+=========================  =====================================================================
+
+Outcomes follow :mod:`d2t2.envs.outcomes` (rewards and termination only).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from d2t2.envs.outcomes import episode_outcome, outcome_rates
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan
+    se = float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else 0.0
+    return float(x.mean()), se
+
+
+def normalized_scores(
+    returns: Sequence[float], ref_min: float | None, ref_max: float | None
+) -> np.ndarray | None:
+    """D4RL normalisation (x100); None when a reference is missing or they coincide."""
+    if ref_min is None or ref_max is None:
+        return None
+    lo, hi = float(ref_min), float(ref_max)
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi == lo:
+        return None
+    return 100.0 * (np.asarray(returns, dtype=np.float64) - lo) / (hi - lo)
+
+
+def episode_records(env_id: str, records) -> list[dict]:
+    """``EpisodeRecord``s -> the per-episode rows written to episodes.json / .csv."""
+    return [
+        {
+            "episode": r.index,
+            "seed": r.seed,
+            "return": r.total,
+            "length": r.length,
+            "terminated": r.terminated,
+            "outcome": episode_outcome(env_id, np.asarray(r.rewards), r.terminated),
+        }
+        for r in records
+    ]
+
+
+def compute_metrics(
+    env_id: str,
+    records,
+    *,
+    ref_min: float | None = None,
+    ref_max: float | None = None,
+    optimal_success: float | None = None,
+) -> dict[str, float]:
+    """The metrics of the module table from ``EpisodeRecord``s (rewards, terminated, length)."""
+    returns = [r.total for r in records]
+    metrics: dict[str, float] = {"episodes": float(len(records))}
+    metrics["return_mean"], metrics["return_se"] = mean_se(returns)
+    metrics["length_mean"] = mean_se([r.length for r in records])[0]
+    scores = normalized_scores(returns, ref_min, ref_max)
+    if scores is not None:
+        metrics["normalized_score_mean"], metrics["normalized_score_se"] = mean_se(scores)
+    rates = outcome_rates(
+        env_id, [np.asarray(r.rewards) for r in records], np.array([r.terminated for r in records])
+    )
+    metrics.update(rates)
+    if optimal_success is not None and "success_rate" in rates and optimal_success > 0:
+        metrics["optimal_success"] = float(optimal_success)
+        metrics["pct_optimal"] = 100.0 * rates["success_rate"] / optimal_success
+    return metrics
+
+
+def frozenlake_optimum(env) -> tuple[float, list[str]] | None:
+    """(P*, map rows) of a d2t2 StochasticFrozenLake env (``env`` as made by gym.make), or None
+    for any other env. The horizon is the env's time limit."""
+    from d2t2.envs.frozenlake import StochasticFrozenLakeEnv, optimal_success_probability
+
+    inner = env.unwrapped
+    if not isinstance(inner, StochasticFrozenLakeEnv):
+        return None
+    horizon = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 100
+    return optimal_success_probability(inner.desc_rows, inner.p, horizon), list(inner.desc_rows)
+
+
+__all__ = [
+    "compute_metrics",
+    "episode_records",
+    "frozenlake_optimum",
+    "mean_se",
+    "normalized_scores",
+]
