@@ -70,6 +70,8 @@ class PipelineResult:
     dataset_digest: str
     stages: dict[str, StageResult]
     bundle_path: Path
+    #: The MLflow run and registered version (:class:`d2t2.tracking.PipelineTracking`).
+    tracking: Any = None
 
 
 def smoke_overrides(experiment: str) -> dict[str, Any]:
@@ -152,7 +154,12 @@ def run_pipeline(
         _attach_stage_labels(stage_name, result, dm, plain)
 
     bundle_path = export_bundle(experiment, plain, store, dataset_id, digest, results, home)
-    return PipelineResult(experiment, plain, dataset_id, digest, results, bundle_path)
+    result = PipelineResult(experiment, plain, dataset_id, digest, results, bundle_path)
+    from d2t2.tracking import log_pipeline
+
+    # Logged and registered only now that the bundle exists: no half-registered version.
+    result.tracking = log_pipeline(result)
+    return result
 
 
 # --- the dataset -----------------------------------------------------------------------------
@@ -347,7 +354,8 @@ def write_fit_config(directory: Path, module_cls, params, trainer_cfg, dm) -> Pa
 def _trainer(stage_name: str, trainer_cfg: dict[str, Any], directory: Path, progress: bool):
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
-    from lightning.pytorch.loggers import CSVLogger
+
+    from d2t2.tracking import stage_logger
 
     max_steps = int(trainer_cfg["max_steps"])
     if stage_name == "value":
@@ -374,7 +382,7 @@ def _trainer(stage_name: str, trainer_cfg: dict[str, Any], directory: Path, prog
         precision=trainer_cfg["precision"],
         gradient_clip_val=None if stage_name == "value" else trainer_cfg["gradient_clip_val"],
         log_every_n_steps=trainer_cfg["log_every_n_steps"],
-        logger=CSVLogger(directory, name="logs"),
+        logger=stage_logger(stage_name, trainer_cfg, directory),
         callbacks=callbacks,
         enable_progress_bar=progress,
         enable_model_summary=False,

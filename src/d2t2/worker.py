@@ -1,0 +1,335 @@
+"""``d2t2 worker``: evaluate registered policy versions that have no result yet.
+
+A result belongs to a (version, evaluation config) pair; the config (episodes, parallel envs,
+seed) is named by its hash ``h``. The worker keeps its state on the version, as tags::
+
+    d2t2.eval.<h>.status    running | done | failed
+    d2t2.eval.<h>.run_id    the evaluation run (experiment ``d2t2-evaluation``)
+    d2t2.eval.<h>.worker    host:pid of the claimant, and .claimed its unix time
+    d2t2.eval.<h>.error     why the version failed (files missing, not a d2t2 model, pickles)
+    d2t2.eval.<h>.<metric>  headline metrics (return_mean, success_rate, ...), and .config
+
+The evaluation runs are the source of truth and the tags a summary, so every crash point ends
+with exactly one FINISHED run per (version, h):
+
+* a run is marked FINISHED only after its metrics and files are logged, and the ``done`` tags are
+  written after that; a worker killed in between leaves a FINISHED run that the next pass
+  adopts (it fills the tags from the run) instead of evaluating again;
+* a ``running`` claim whose claimant is dead (same host, no such process) or older than
+  ``stale_after`` is redone, and every unfinished run of that pair is marked FAILED first;
+* a claim by a live worker is left alone (``busy``); two workers claiming at once both read the
+  claim back and the loser withdraws (deletes its run) before evaluating anything.
+
+A version is never loaded through MLflow (``mlflow.pyfunc.load_model`` would unpickle a
+cloudpickled model): the worker downloads its files, refuses any pickle, reads the bundle's JSON
+manifest and safetensors (:func:`d2t2.tracking.fetch_bundle`), and hands the bundle folder to
+the evaluation engine. A refused version is marked ``failed`` with the reason and the worker
+goes on with the others.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import socket
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from d2t2 import tracking
+from d2t2.config import EvaluationConfig, config_hash
+from d2t2.errors import ConfigError, D2T2Error, TrackingError
+from d2t2.tracking import VersionRef
+
+HEADLINE = ("return_mean", "return_se", "success_rate", "crash_rate", "normalized_score_mean")
+STALE_AFTER_S = 6 * 3600.0
+
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    """The evaluation config a worker evaluates under (defaults: :class:`EvaluationConfig`)."""
+
+    episodes: int = EvaluationConfig.episodes
+    num_envs: int = EvaluationConfig.num_envs
+    seed: int = EvaluationConfig.seed
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.num_envs < 1:
+            raise ConfigError("evaluation needs at least one episode and one environment")
+
+    @property
+    def hash(self) -> str:
+        return config_hash("d2t2-evaluation", dataclasses.asdict(self))[:12]
+
+
+def resolve_settings(
+    version_tags: dict[str, str], overrides: dict[str, int | None]
+) -> EvaluationSettings:
+    """The worker's options where given, else the evaluation config the version was trained
+    with (as ``d2t2 evaluate`` does), else the :class:`EvaluationConfig` defaults."""
+    try:
+        trained = json.loads(version_tags.get(tracking.EVALUATION_CONFIG, "{}"))
+    except json.JSONDecodeError:
+        trained = {}
+    values = {}
+    for name in ("episodes", "num_envs", "seed"):
+        given = overrides.get(name)
+        if given is None:
+            given = trained.get(name, getattr(EvaluationConfig, name))
+        values[name] = int(given)
+    return EvaluationSettings(**values)
+
+
+@dataclass
+class Outcome:
+    ref: VersionRef
+    state: str  # evaluated | done (already) | failed | refused (failed before) | busy
+    run_id: str | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+
+
+class _Keys:
+    """The version tag names of one evaluation config."""
+
+    def __init__(self, eval_hash: str) -> None:
+        self.prefix = p = f"d2t2.eval.{eval_hash}."
+        self.status, self.run_id, self.worker = p + "status", p + "run_id", p + "worker"
+        self.claimed, self.error, self.config = p + "claimed", p + "error", p + "config"
+
+
+def run_worker(
+    *,
+    model: str | None = None,
+    alias: str | None = None,
+    all_versions: bool = False,
+    poll: float | None = None,
+    episodes: int | None = None,
+    num_envs: int | None = None,
+    seed: int | None = None,
+    promote_best: str | None = None,
+    metric: str = "return_mean",
+    progress: bool = False,
+    stale_after: float = STALE_AFTER_S,
+    echo: Callable[[str], None] = print,
+    max_passes: int | None = None,
+) -> list[Outcome]:
+    """One pass over the versions (``poll=None``), or a pass every ``poll`` seconds until
+    interrupted (or ``max_passes``). Returns the outcomes of the last pass."""
+    if alias is not None and all_versions:
+        raise ConfigError("--alias and --all-versions exclude each other")
+    overrides = {"episodes": episodes, "num_envs": num_envs, "seed": seed}
+    tracking.check_reachable()
+    # An alias is resolved once, here: moving it later (even by --promote-best) changes
+    # nothing for this worker.
+    fixed = tracking.resolve_versions(model, alias, all_versions) if alias is not None else None
+    passes = 0
+    while True:
+        refs = fixed if fixed is not None else tracking.resolve_versions(model, None, all_versions)
+        outcomes = [evaluate_version(ref, overrides, progress, stale_after, echo) for ref in refs]
+        if promote_best:
+            names = sorted({r.name for r in refs})
+            promote_best_version(names, overrides, promote_best, metric, echo)
+        passes += 1
+        if poll is None or (max_passes is not None and passes >= max_passes):
+            return outcomes
+        time.sleep(poll)
+
+
+def evaluate_version(
+    ref: VersionRef,
+    overrides: dict[str, int | None] | None = None,
+    progress: bool = False,
+    stale_after: float = STALE_AFTER_S,
+    echo: Callable[[str], None] = print,
+) -> Outcome:
+    """Bring one (version, evaluation settings) pair to exactly one result (see the module
+    docstring)."""
+    tags = tracking.version_tags(ref)
+    settings = resolve_settings(tags, overrides or {})
+    h = settings.hash
+    keys = _Keys(h)
+    runs = tracking.evaluation_runs(ref, h)
+    finished = [r for r in runs if r.status == "FINISHED"]
+    if finished:
+        result = finished[0]
+        if tags.get(keys.status) != "done" or tags.get(keys.run_id) != result.run_id:
+            # Killed after FINISHED but before the tags: adopt the complete run.
+            tracking.set_version_tags(
+                ref, _done_tags(keys, result.run_id, result.metrics, settings)
+            )
+        echo(f"{ref}: already evaluated under {h} (run {result.run_id})")
+        return Outcome(ref, "done", result.run_id, result.metrics)
+    if tags.get(keys.status) == "failed":
+        echo(f"{ref}: failed before under {h}: {tags.get(keys.error, '')}")
+        return Outcome(ref, "refused", tags.get(keys.run_id), error=tags.get(keys.error))
+    if tags.get(keys.status) == "running" and _claim_alive(tags, keys, stale_after):
+        echo(f"{ref}: being evaluated by {tags.get(keys.worker)}")
+        return Outcome(ref, "busy", tags.get(keys.run_id))
+    for stale in runs:
+        if stale.status in ("RUNNING", "SCHEDULED"):
+            reason = (
+                f"abandoned: its worker ({tags.get(keys.worker, '?')}) stopped before finishing"
+            )
+            tracking.end_run(stale.run_id, "FAILED", reason)
+    return _claim_and_evaluate(ref, settings, keys, progress, echo)
+
+
+def _claim_and_evaluate(
+    ref: VersionRef, settings: EvaluationSettings, keys: _Keys, progress: bool, echo
+) -> Outcome:
+    me = _identity()
+    run_id = tracking.start_evaluation_run(
+        ref, settings.hash, dataclasses.asdict(settings), {"d2t2.worker": me}
+    )
+    claim = {keys.status: "running", keys.run_id: run_id, keys.worker: me}
+    tracking.set_version_tags(ref, {**claim, keys.claimed: f"{time.time():.0f}"})
+    if tracking.version_tags(ref).get(keys.run_id) != run_id:  # another worker claimed it too
+        tracking.delete_run(run_id)
+        echo(f"{ref}: claimed by another worker at the same time; leaving it")
+        return Outcome(ref, "busy")
+    echo(f"{ref}: evaluating under {settings.hash} ({settings.episodes} episodes), run {run_id}")
+    try:
+        with tempfile.TemporaryDirectory(prefix="d2t2-worker-") as tmp:
+            bundle = tracking.fetch_model(ref.uri, Path(tmp) / "model")
+            out_dir = Path(tmp) / "results"
+            out_dir.mkdir()
+            metrics, engine_hash = _evaluate(bundle, settings, out_dir, progress)
+            tracking.finish_evaluation_run(
+                run_id, ref, metrics, out_dir, {"d2t2.engine_config_hash": engine_hash}
+            )
+    except TrackingError:
+        raise  # the server, not the version: leave the claim for the next pass to redo
+    except Exception as err:  # noqa: BLE001 - any failure of this version; carry on with others
+        reason = str(err).strip() or type(err).__name__
+        if not isinstance(err, D2T2Error):
+            reason = f"{type(err).__name__}: {reason}"
+            echo(traceback.format_exc())
+        tracking.end_run(run_id, "FAILED", reason)
+        tracking.set_version_tags(ref, {keys.status: "failed", keys.error: reason[:5000]})
+        echo(f"{ref}: failed: {reason}")
+        return Outcome(ref, "failed", run_id, error=reason)
+    tracking.set_version_tags(ref, _done_tags(keys, run_id, metrics, settings))
+    echo(f"{ref}: done, " + ", ".join(f"{k} {metrics[k]:.4g}" for k in HEADLINE if k in metrics))
+    return Outcome(ref, "evaluated", run_id, metrics)
+
+
+def _evaluate(
+    bundle: Path, settings: EvaluationSettings, out_dir: Path, progress: bool
+) -> tuple[dict[str, float], str]:
+    """Run the evaluation engine; its numeric metrics and config hash. Files go to out_dir."""
+    from d2t2.evaluation import evaluate_bundle, write_results
+
+    result = evaluate_bundle(
+        bundle,
+        episodes=settings.episodes,
+        num_envs=settings.num_envs,
+        seed=settings.seed,
+        progress=progress,
+    )
+    write_results(result, out_dir)
+    config_file = out_dir / "evaluation_config.json"
+    if not config_file.exists():
+        config_file.write_text(json.dumps(result.config, indent=2, sort_keys=True, default=str))
+    metrics = {
+        k: float(v)
+        for k, v in result.metrics.items()
+        if isinstance(v, int | float) and not isinstance(v, bool)
+    }
+    return metrics, str(result.config_hash)
+
+
+def _done_tags(
+    keys: _Keys, run_id: str, metrics: dict[str, float], settings: EvaluationSettings
+) -> dict[str, str]:
+    tags = {
+        keys.status: "done",
+        keys.run_id: run_id,
+        keys.error: "",
+        keys.config: json.dumps(dataclasses.asdict(settings), sort_keys=True),
+    }
+    tags.update({keys.prefix + k: f"{metrics[k]:.6g}" for k in HEADLINE if k in metrics})
+    return tags
+
+
+def _identity() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _claim_alive(tags: dict[str, str], keys: _Keys, stale_after: float) -> bool:
+    """Is the claimant of a ``running`` claim still at work? Dead on this host if its process
+    is gone (or is us: an earlier pass of this process gave up on it); anywhere, once older
+    than ``stale_after``."""
+    try:
+        age = time.time() - float(tags.get(keys.claimed, "0"))
+    except ValueError:
+        return False
+    if age > stale_after:
+        return False
+    host, _, pid = tags.get(keys.worker, "").rpartition(":")
+    if host != socket.gethostname():
+        return True
+    if not pid.isdigit() or int(pid) in (0, os.getpid()):
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def promote_best_version(
+    names: Sequence[str],
+    overrides: dict[str, int | None],
+    alias: str,
+    metric: str = "return_mean",
+    echo: Callable[[str], None] = print,
+) -> dict[str, str]:
+    """Point ``alias`` of each model at its version with the best ``metric``, each version
+    scored under the settings the worker evaluates it with (a leading ``-`` picks the lowest,
+    e.g. ``-crash_rate``). Returns model -> chosen version."""
+    lowest = metric.startswith("-")
+    name_of_metric = metric.lstrip("-")
+    chosen = {}
+    for name in names:
+        scored = []
+        for info in tracking.list_versions(name):
+            keys = _Keys(resolve_settings(info.tags, overrides).hash)
+            value = info.tags.get(keys.prefix + name_of_metric)
+            if info.tags.get(keys.status) == "done" and value is not None:
+                with contextlib.suppress(ValueError):
+                    score = float(value)
+                    if not math.isnan(score):
+                        scored.append((-score if lowest else score, int(info.version)))
+        if not scored:
+            echo(f"{name}: no evaluated version has {name_of_metric}; {alias} unchanged")
+            continue
+        best = str(max(scored)[1])  # ties go to the newer version
+        chosen[name] = best
+        if tracking.get_alias(name, alias) != best:
+            tracking.set_alias(name, alias, best)
+            echo(f"{name}: {alias} -> version {best} ({name_of_metric})")
+    return chosen
+
+
+def summary(outcomes: Sequence[Outcome]) -> list[dict[str, Any]]:
+    return [
+        {
+            "model": o.ref.name,
+            "version": o.ref.version,
+            "state": o.state,
+            "run_id": o.run_id,
+            "metrics": o.metrics,
+            "error": o.error,
+        }
+        for o in outcomes
+    ]

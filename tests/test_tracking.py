@@ -1,0 +1,227 @@
+"""Tracking and registry (issue 6 items 2, 3, 5): what `d2t2 run` logs and registers in MLflow,
+against the embedded sqlite default and a real `mlflow server`; the pyfunc's predict; errors."""
+
+from __future__ import annotations
+
+import json
+
+import mlflow
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from d2t2 import tracking
+from d2t2.bundle import PICKLE_SUFFIXES, load_bundle
+from d2t2.cli import main
+from d2t2.errors import TrackingError
+from d2t2.pipeline import run_pipeline
+from d2t2.serving import History, predict_actions
+from tests.mlflow_server import free_port
+
+
+def use_trained_cache(monkeypatch, trained, uri: str | None = None) -> None:
+    """Reuse the session's dataset and stage cache; log to ``uri`` (default: this test's own
+    sqlite store, set by conftest)."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", trained.env["MINARI_DATASETS_PATH"])
+    monkeypatch.setenv("D2T2_HOME", trained.env["D2T2_HOME"])
+    if uri is not None:
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+
+
+def client_for(uri: str) -> MlflowClient:
+    mlflow.set_tracking_uri(uri)
+    return MlflowClient(uri, uri)
+
+
+def model_id_of(version) -> str:
+    return version.model_id or version.source.removeprefix("models:/")
+
+
+def logged_files(client, model_id, path=None) -> list[str]:
+    out = []
+    for entry in client.list_logged_model_artifacts(model_id, path):
+        out += logged_files(client, model_id, entry.path) if entry.is_dir else [entry.path]
+    return out
+
+
+# --- what a pipeline run leaves in MLflow ----------------------------------------------------
+
+
+def test_pipeline_run_logs_config_dataset_code_stages_and_registers(trained_pipeline):
+    uri = trained_pipeline.env["MLFLOW_TRACKING_URI"]
+    result = trained_pipeline.result
+    tracked = result.tracking
+    client = client_for(uri)
+    run = client.get_run(tracked.run_id)
+    assert run.info.status == "FINISHED"
+    assert run.data.params["method"] == "d2t2"
+    assert run.data.params["stages.policy.trainer.max_steps"] == "4"
+    assert run.data.tags["d2t2.dataset.digest"] == result.dataset_digest
+    assert run.data.tags["d2t2.version"]
+    assert run.inputs.dataset_inputs[0].dataset.digest == result.dataset_digest
+    artifacts = {a.path for a in client.list_artifacts(tracked.run_id, "config")}
+    assert "config/experiment.yaml" in artifacts
+    plots = {a.path for a in client.list_artifacts(tracked.run_id, "plots")}
+    assert "plots/training.png" in plots
+    # every stage fit is a child run with per-step metrics, the stage YAML and a plot
+    assert set(tracked.stage_runs) == {"value", "guidance", "latent", "policy"}
+    for name, stage_run_id in tracked.stage_runs.items():
+        stage_run = client.get_run(stage_run_id)
+        assert stage_run.data.tags["mlflow.parentRunId"] == tracked.run_id
+        assert stage_run.data.tags["d2t2.stage_key"] == result.stages[name].key
+        assert stage_run.info.status == "FINISHED"
+        if name != "value":  # IQL logs per update, the others per step
+            history = client.get_metric_history(stage_run_id, "train/loss_step")
+            assert [m.step for m in history] == [0, 1, 2, 3]
+        names = {a.path for a in client.list_artifacts(stage_run_id, "config")}
+        assert names == {"config/stage.yaml"}
+        assert client.list_artifacts(stage_run_id, "plots")
+    # the registered version: pyfunc from code + the bundle, no pickle anywhere
+    registered = tracked.registered
+    assert (registered.name, registered.version) == ("tailgate-d2t2", "1")
+    version = client.get_model_version("tailgate-d2t2", "1")
+    assert version.run_id == tracked.run_id
+    assert version.tags["d2t2.dataset.digest"] == result.dataset_digest
+    files = logged_files(client, model_id_of(version))
+    assert not [f for f in files if f.endswith(PICKLE_SUFFIXES)], files
+    assert any(f.endswith("pyfunc_model.py") for f in files)
+    assert any(f.endswith("policy.safetensors") for f in files)
+    assert any(f.endswith("manifest.json") for f in files)
+
+
+def test_pyfunc_predicts_one_action_per_history_as_the_policy_does(trained_pipeline, monkeypatch):
+    """The registered model, loaded by MLflow, gives the action the trained policy gives on
+    the same dataset window (conditioning recomputed from g_zeta and the VAE, as at training)."""
+    from d2t2.data.sources import load_trajectories
+    from d2t2.data.windows import gather_windows
+
+    use_trained_cache(monkeypatch, trained_pipeline, trained_pipeline.env["MLFLOW_TRACKING_URI"])
+    result = trained_pipeline.result
+    bundle = load_bundle(result.bundle_path)
+    k = bundle.manifest["context_length"]
+    store = load_trajectories(result.dataset_id)
+    with np.load(result.stages["latent"].directory / "labels.npz") as saved:
+        store = store.with_labels(latent=saved["latent"].astype(np.float32))
+    episode = int(np.argmax(store.episode_lengths))
+    start = int(store.episode_starts[episode])
+    steps = [0, 2, k + 3]  # before and after the context window fills
+    histories = [
+        History(
+            store.observations[start : start + t + 1],
+            store.actions[start : start + t],
+            store.rewards[start : start + t],
+        )
+        for t in steps
+    ]
+    ours = predict_actions(bundle, histories)
+    windows = gather_windows(store, np.array([start + t for t in steps]), k)
+    import torch
+
+    tensors = {n: torch.from_numpy(np.ascontiguousarray(a)) for n, a in windows.items()}
+    expected = bundle.modules["policy"].predict_action(tensors).numpy()
+    np.testing.assert_allclose(ours, expected, rtol=1e-5, atol=1e-6)
+
+    model = mlflow.pyfunc.load_model("models:/tailgate-d2t2/1")
+    rows = [
+        {
+            "observations": h.observations.tolist(),
+            "actions": h.actions.tolist(),
+            "rewards": h.rewards.tolist(),
+        }
+        for h in histories
+    ]
+    import pandas as pd
+
+    for model_input in (rows, pd.DataFrame(rows)):
+        actions = model.predict(model_input)
+        assert actions.shape == (3, 1)
+        np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
+    first = model.predict({"observations": rows[0]["observations"]})  # one history, t = 0
+    np.testing.assert_allclose(first, expected[:1], rtol=1e-5, atol=1e-6)
+
+
+def test_run_against_a_server_logs_stage_runs_and_registers(
+    trained_pipeline, mlflow_server, monkeypatch, capsys
+):
+    use_trained_cache(monkeypatch, trained_pipeline, mlflow_server.url)
+    # Only the policy retrains (its key changes); the cached stages are linked, not retrained.
+    overrides = [*trained_pipeline.overrides, "stages.policy.params.n_layer=1"]
+    code = main(["run", "tailgate-d2t2", *overrides, "--smoke", "--no-progress", "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    name, version = summary["registered_model"]["name"], summary["registered_model"]["version"]
+    client = client_for(mlflow_server.url)
+    run = client.get_run(summary["mlflow"]["run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["d2t2.stage.policy.cached"] == "false"
+    children = client.search_runs(
+        [run.info.experiment_id], f"tags.`mlflow.parentRunId` = '{run.info.run_id}'"
+    )
+    assert [c.data.tags["d2t2.stage"] for c in children] == ["policy"]
+    model_version = client.get_model_version(name, version)
+    files = logged_files(client, model_id_of(model_version))
+    assert not [f for f in files if f.endswith(PICKLE_SUFFIXES)]
+    # served artifacts: the pyfunc loads over HTTP and predicts
+    model = mlflow.pyfunc.load_model(f"models:/{name}/{version}")
+    assert model.predict({"observations": [[0.0, 10.0, 15.0, 9.0]]}).shape == (1, 1)
+
+
+# --- the registry commands ---------------------------------------------------------------------
+
+
+def test_models_list_and_promote(trained_pipeline, monkeypatch, capsys):
+    use_trained_cache(monkeypatch, trained_pipeline)
+    tracking.log_pipeline(trained_pipeline.result)  # version 1 in this test's store
+    assert main(["models", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "tailgate-d2t2" in out and "not evaluated" in out
+    assert main(["models", "promote", "tailgate-d2t2", "1", "champion"]) == 0
+    client = client_for(tracking.tracking_uri())
+    assert str(client.get_model_version_by_alias("tailgate-d2t2", "champion").version) == "1"
+    assert main(["models", "list", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert listing[0]["aliases"] == ["champion"]
+    assert main(["models", "promote", "tailgate-d2t2", "7", "champion"]) == 2
+    assert "tailgate-d2t2" in capsys.readouterr().err
+
+
+# --- errors ------------------------------------------------------------------------------------
+
+
+def test_unreachable_server_is_one_line_before_anything_runs(monkeypatch, tmp_path, capsys):
+    uri = f"http://127.0.0.1:{free_port()}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("D2T2_HOME", str(tmp_path / "home"))
+    assert main(["run", "gambling-bc", "--smoke", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and uri in err and "MLFLOW_TRACKING_URI" in err
+    assert not (tmp_path / "home").exists()  # no dataset, no stage, no bundle
+    with pytest.raises(TrackingError, match="unreachable"):
+        run_pipeline("gambling-bc", smoke=True, progress=False)  # fails at the first stage
+    assert not list((tmp_path / "home").glob("stages/*/*/done.json"))
+    assert main(["worker", "--once"]) == 2
+    assert main(["models", "list"]) == 2
+
+
+def test_a_failed_registration_leaves_no_version_and_a_failed_run(trained_pipeline, monkeypatch):
+    from mlflow.exceptions import MlflowException
+
+    use_trained_cache(monkeypatch, trained_pipeline)
+
+    def refuse(*args, **kwargs):
+        raise MlflowException("simulated registry outage")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(MlflowClient, "create_model_version", refuse)
+        with pytest.raises(TrackingError, match="simulated registry outage"):
+            tracking.log_pipeline(trained_pipeline.result)
+    client = client_for(tracking.tracking_uri())
+    assert client.search_model_versions("name = 'tailgate-d2t2'") == []
+    runs = client.search_runs([client.get_experiment_by_name("d2t2").experiment_id])
+    assert [r.info.status for r in runs] == ["FAILED"]
+
+
+def test_a_file_store_uri_is_refused_clearly(monkeypatch):
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    with pytest.raises(TrackingError, match="sqlite:///"):
+        tracking.check_reachable("file:///tmp/mlruns")
