@@ -1,26 +1,31 @@
-"""Evaluation speed: the batched KV-cached engine against an official-DT-style loop (issue 5).
+"""Evaluation speed: the batched engine, in both modes, against an official-DT-style loop.
 
     python benchmarks/eval_speed.py [--episodes 100] [--num-envs 10,100] [--naive-episodes N] [--json]
 
 For each task (Hopper-v5 and d2t2/Tailgate-v0) an untrained DT-sized policy (PolicyStage,
-3 layers, 128 dims, 1 head, context 20, return-to-go conditioning) is rolled out three ways:
+3 layers, 128 dims, 1 head, context 20, return-to-go conditioning) is rolled out four ways:
 
-* ``ours``: :func:`d2t2.evaluation.rollout.run_episodes` - ``num_envs`` sub-envs of a
-  SyncVectorEnv, the policy batched over them, one KV-cached step per env step;
+* ``window``: :func:`d2t2.evaluation.rollout.run_episodes` in mode ``"window"`` (the default
+  for this 3-layer policy) - ``num_envs`` sub-envs of a SyncVectorEnv, every step one batched
+  forward over each sub-env's last K = 20 steps (the same actions as ``naive``);
+* ``cache``: the same in mode ``"cache"``, one KV-cached step per env step (other actions
+  once the window is full, since the policy has more than one layer);
 * ``naive``: what official DT evaluation does - one env at a time, batch 1, and every step a
   full forward over the last K = 20 steps (left-padded, masked), no cache;
 * ``env_only``: the same vector env and episode schedule stepped with a fixed zero action.
 
 Episodes end at different lengths under different actions, so every figure is also reported
-per env step, and the ratios compare time per env step: ``speedup_vs_naive`` =
-naive s/step / ours s/step (target >= 20), ``overhead_vs_env_only`` = ours s/step / env-only
-s/step (target <= 2). All three run on one torch thread (faster for every variant on a shared
-2-core machine; see ``d2t2.evaluation.rollout.one_thread``). ``--naive-episodes`` times the
-naive loop on fewer episodes (it is the slow one); its per-step time is what the ratio uses.
+per env step, and the ratios compare time per env step: ``speedup_vs_naive_<mode>`` =
+naive s/step / mode s/step (target >= 20), ``overhead_vs_env_only_<mode>`` = mode s/step /
+env-only s/step (target <= 2); the unsuffixed ``speedup_vs_naive`` / ``overhead_vs_env_only``
+are the default mode's (``default_mode``: what ``"auto"`` picks for this policy). All run on
+one torch thread (faster for every variant on a shared 2-core machine; see
+``d2t2.evaluation.rollout.one_thread``). ``--naive-episodes`` times the naive loop on fewer
+episodes (it is the slow one); its per-step time is what the ratio uses.
 
 Prints a table, writes ``benchmarks/results/eval_speed.json``, and with ``--json`` prints the
-JSON object as the last line; its top-level ``speedup_vs_naive`` / ``overhead_vs_env_only`` are
-Hopper's with the largest ``--num-envs`` (every row is under ``tasks``).
+JSON object as the last line; its top-level ratios are Hopper's with the largest
+``--num-envs`` (every row is under ``tasks``).
 """
 
 from __future__ import annotations
@@ -61,7 +66,10 @@ def make_policy(obs_dim, act_dim, return_scale, max_timestep, context):
     return policy.eval()
 
 
-def time_ours(policy, env_id, episodes, num_envs, target):
+MODES = ("window", "cache")
+
+
+def time_ours(policy, env_id, episodes, num_envs, target, mode):
     from d2t2.evaluation.policies import TransformerActor
     from d2t2.evaluation.rollout import (
         ActionAdapter,
@@ -76,7 +84,7 @@ def time_ours(policy, env_id, episodes, num_envs, target):
     space = envs.single_observation_space
     obs_dim = int(np.prod(space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
-    actor = TransformerActor(policy, num_envs, rtg_target=target)
+    actor = TransformerActor(policy, num_envs, rtg_target=target, mode=mode)
     start = time.perf_counter()
     records = run_episodes(
         envs,
@@ -171,40 +179,49 @@ def time_naive(policy, env_id, episodes, context, target):
 
 def bench_task(env_id, args) -> list[dict]:
     """One row per ``num_envs`` setting; the naive loop (batch 1 by definition) runs once."""
+    from d2t2.evaluation.modes import resolve_mode
     from d2t2.evaluation.rollout import one_thread
 
     obs_dim, act_dim, scale, target, max_t = TASKS[env_id]
     policy = make_policy(obs_dim, act_dim, scale, max_t, args.context)
+    default = resolve_mode("auto", policy)
     naive_eps = args.naive_episodes or args.episodes
     rows = []
     with one_thread():
-        time_ours(policy, env_id, 10, 10, target)  # warm up allocator and imports
+        for mode in MODES:  # warm up allocator and imports
+            time_ours(policy, env_id, 10, 10, target, mode)
         naive_s, naive_steps = time_naive(policy, env_id, naive_eps, args.context, target)
+        naive = naive_s / naive_steps
         for num_envs in args.num_envs:
-            ours_s, ours_steps = time_ours(policy, env_id, args.episodes, num_envs, target)
             env_s, env_steps = time_env_only(env_id, args.episodes, num_envs)
-            ours, env_only = ours_s / ours_steps, env_s / env_steps
-            naive = naive_s / naive_steps
-            rows.append(
-                {
-                    "env": env_id,
-                    "episodes": args.episodes,
-                    "num_envs": num_envs,
-                    "context": args.context,
-                    "naive_episodes": naive_eps,
-                    "ours_s": ours_s,
-                    "ours_steps": ours_steps,
-                    "env_only_s": env_s,
-                    "env_only_steps": env_steps,
-                    "naive_s": naive_s,
-                    "naive_steps": naive_steps,
-                    "ours_us_per_step": 1e6 * ours,
-                    "env_only_us_per_step": 1e6 * env_only,
-                    "naive_us_per_step": 1e6 * naive,
-                    "speedup_vs_naive": naive / ours,
-                    "overhead_vs_env_only": ours / env_only,
-                }
-            )
+            env_only = env_s / env_steps
+            row = {
+                "env": env_id,
+                "episodes": args.episodes,
+                "num_envs": num_envs,
+                "context": args.context,
+                "default_mode": default,
+                "naive_episodes": naive_eps,
+                "env_only_s": env_s,
+                "env_only_steps": env_steps,
+                "naive_s": naive_s,
+                "naive_steps": naive_steps,
+                "env_only_us_per_step": 1e6 * env_only,
+                "naive_us_per_step": 1e6 * naive,
+            }
+            for mode in MODES:
+                mode_s, mode_steps = time_ours(
+                    policy, env_id, args.episodes, num_envs, target, mode
+                )
+                per_step = mode_s / mode_steps
+                row[f"{mode}_s"] = mode_s
+                row[f"{mode}_steps"] = mode_steps
+                row[f"{mode}_us_per_step"] = 1e6 * per_step
+                row[f"speedup_vs_naive_{mode}"] = naive / per_step
+                row[f"overhead_vs_env_only_{mode}"] = per_step / env_only
+            row["speedup_vs_naive"] = row[f"speedup_vs_naive_{default}"]
+            row["overhead_vs_env_only"] = row[f"overhead_vs_env_only_{default}"]
+            rows.append(row)
     return rows
 
 
@@ -228,21 +245,31 @@ def main() -> None:
 
     rows = [row for env_id in args.tasks.split(",") for row in bench_task(env_id, args)]
     print(
-        f"{'env':<18} {'envs':>5} {'steps':>7} {'ours us/step':>13} {'env-only':>9} {'naive':>9} "
-        f"{'speedup':>8} {'overhead':>9}"
+        f"{'env':<18} {'envs':>5} {'mode':>7} {'steps':>7} {'us/step':>9} {'env-only':>9} "
+        f"{'naive':>9} {'speedup':>8} {'overhead':>9}"
     )
     for r in rows:
-        print(
-            f"{r['env']:<18} {r['num_envs']:>5} {r['ours_steps']:>7} {r['ours_us_per_step']:>13.1f} "
-            f"{r['env_only_us_per_step']:>9.1f} {r['naive_us_per_step']:>9.1f} "
-            f"{r['speedup_vs_naive']:>7.1f}x {r['overhead_vs_env_only']:>8.2f}x"
-        )
+        for mode in MODES:
+            name = f"{mode}*" if mode == r["default_mode"] else mode
+            print(
+                f"{r['env']:<18} {r['num_envs']:>5} {name:>7} {r[f'{mode}_steps']:>7} "
+                f"{r[f'{mode}_us_per_step']:>9.1f} {r['env_only_us_per_step']:>9.1f} "
+                f"{r['naive_us_per_step']:>9.1f} {r[f'speedup_vs_naive_{mode}']:>7.1f}x "
+                f"{r[f'overhead_vs_env_only_{mode}']:>8.2f}x"
+            )
+    print("* the default mode (auto) for this policy")
     # Headline: the first task (Hopper) with the largest batch of sub-envs.
     head = max((r for r in rows if r["env"] == rows[0]["env"]), key=lambda r: r["num_envs"])
     result = {
         "headline": {"env": head["env"], "num_envs": head["num_envs"]},
+        "default_mode": head["default_mode"],
         "speedup_vs_naive": head["speedup_vs_naive"],
         "overhead_vs_env_only": head["overhead_vs_env_only"],
+        **{
+            f"{ratio}_{mode}": head[f"{ratio}_{mode}"]
+            for ratio in ("speedup_vs_naive", "overhead_vs_env_only")
+            for mode in MODES
+        },
         "tasks": rows,
         "torch": torch.__version__,
         "torch_threads": 1,

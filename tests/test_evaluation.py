@@ -1,4 +1,5 @@
-"""The evaluation engine: KV-cache equivalence, seeding, metrics, files and the CLI."""
+"""The evaluation engine: window and KV-cache modes against recomputation, seeding, metrics,
+files and the CLI."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from gymnasium import spaces
 
 from d2t2.bundle import load_bundle, save_bundle
 from d2t2.cli import main
+from d2t2.data.trajectories import Trajectories
+from d2t2.data.windows import gather_windows
 from d2t2.envs import FROZENLAKE_ID, GAMBLING_ID, TAILGATE_ID
 from d2t2.envs.frozenlake import optimal_success_probability
 from d2t2.evaluation import evaluate_bundle, write_results
@@ -26,7 +29,7 @@ from d2t2.evaluation.rollout import (
     one_thread,
     run_episodes,
 )
-from d2t2.stages import GuidanceStage, PolicyStage, ValueStage
+from d2t2.stages import GuidanceStage, LatentStage, PolicyStage, ValueStage
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -69,7 +72,7 @@ def _spread_weights(module: torch.nn.Module, seed: int = 0) -> None:
             p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
 
 
-def _policy(n_layer: int, context: int = 3, conditioning: str = "rtg") -> PolicyStage:
+def _policy(n_layer: int, context: int = 3, conditioning: str = "rtg", **kw) -> PolicyStage:
     policy = PolicyStage(
         obs_dim=3,
         action_dim=2,
@@ -82,14 +85,18 @@ def _policy(n_layer: int, context: int = 3, conditioning: str = "rtg") -> Policy
         dropout=0.0,
         max_timestep=16,
         return_scale=2.0,
+        **kw,
     )
     _spread_weights(policy)
     return policy.eval()
 
 
-def _rollout(policy, num_envs: int, episodes: int, seed: int = 3, target: float = 1.5):
+def _rollout(
+    policy, num_envs: int, episodes: int, seed: int = 3, target: float = 1.5, mode="cache", **kw
+):
+    """``kw``: the actor's value / guidance / latent modules."""
     envs = make_vector_env(VaryingEnv, num_envs)
-    actor = TransformerActor(policy, num_envs, rtg_target=target)
+    actor = TransformerActor(policy, num_envs, rtg_target=target, mode=mode, **kw)
     space = VaryingEnv.observation_space
     records = run_episodes(
         envs,
@@ -147,6 +154,105 @@ def test_kv_cached_batched_rollout_equals_recomputation_across_resets_and_slides
     for rec in _rollout(one_layer, num_envs=3, episodes=6, target=target):
         dt = _recomputed(one_layer, rec, target, last_k=3)
         np.testing.assert_allclose(np.array(rec.actions), dt, atol=1e-5, rtol=0)
+
+
+def _store(records: list[EpisodeRecord], **labels: np.ndarray) -> Trajectories:
+    """The recorded episodes as a flat store, so the data layer's own ``gather_windows`` builds
+    the reference windows (left padded, exactly as in training)."""
+    obs = np.concatenate([np.array(r.observations) for r in records])  # T+1 rows each
+    last = np.cumsum([r.length + 1 for r in records]) - 1
+    keep = np.ones(len(obs), dtype=bool)
+    keep[last] = False
+    n = int(keep.sum())
+    return Trajectories(
+        observations=obs[keep],
+        next_observations=obs[np.flatnonzero(keep) + 1],
+        actions=np.concatenate([np.array(r.actions) for r in records]).astype(np.float32),
+        rewards=np.concatenate([r.rewards for r in records]).astype(np.float32),
+        terminations=np.zeros(n, dtype=bool),
+        truncations=np.zeros(n, dtype=bool),
+        episode_starts=np.concatenate(([0], np.cumsum([r.length for r in records]))),
+        observation_space=VaryingEnv.observation_space,
+        action_space=VaryingEnv.action_space,
+        labels=labels,
+    )
+
+
+def _windows(store: Trajectories, k: int) -> dict[str, torch.Tensor]:
+    """The window of length ``k`` ending at every step of ``store``, as tensors."""
+    batch = gather_windows(store, np.arange(store.num_steps), k)
+    return {name: torch.from_numpy(np.ascontiguousarray(x)) for name, x in batch.items()}
+
+
+def _d2t2_modules(conditioning: str):
+    """(policy kwargs, actor modules) for a method with a 2-layer guidance model of another
+    context length than the policy's (the two share one history)."""
+    if conditioning == "rtg":
+        return {}, {}
+    if conditioning == "value":
+        value = ValueStage(3, 2, False, hidden_dim=8, n_hidden=1)
+        _spread_weights(value, 4)
+        return {"conditioning_column": "q_value"}, {"value": value.eval()}
+    guidance = GuidanceStage(
+        3, context_length=4, n_embd=16, n_layer=2, n_head=2, dropout=0.0, max_timestep=16
+    )
+    _spread_weights(guidance, 5)
+    modules = {"guidance": guidance.eval()}
+    if conditioning == "guidance":
+        return {}, modules
+    latent = LatentStage(3, latent_dim=2, hidden_dim=8, n_hidden=1)
+    _spread_weights(latent, 6)
+    modules["latent"] = latent.eval()
+    return {"cond_dim": 2, "conditioning_column": "latent"}, modules
+
+
+@pytest.mark.parametrize("conditioning", ["rtg", "value", "guidance", "latent"])
+def test_window_mode_equals_recomputing_the_last_k_steps_across_resets(conditioning):
+    """Window mode (2-layer policy, 2-layer guidance model for D2T2) on three sub-envs,
+    episodes of 2..9 steps with K = 3: every action (and G_t) equals the stage's window API over
+    ``gather_windows`` of the recorded trajectory, where the cache, once the window has slid,
+    does not."""
+    target = 1.5
+    kw, modules = _d2t2_modules(conditioning)
+    policy = _policy(n_layer=2, conditioning=conditioning, **kw)
+    records = _rollout(policy, 3, 9, target=target, mode="window", **modules)
+    assert max(r.length for r in records) > 4  # both windows slid
+    store = _store(records)
+    if conditioning == "rtg":
+        fed = target - np.concatenate(
+            [np.concatenate(([0.0], np.cumsum(r.rewards)[:-1])) for r in records]
+        )
+    elif conditioning == "value":
+        fed = modules["value"].value(torch.from_numpy(store.observations)).numpy()
+    else:
+        guidance = modules["guidance"].predict_guidance(_windows(store, 4)).numpy()
+        recorded = np.concatenate([np.array(r.guidance) for r in records])
+        np.testing.assert_allclose(recorded, guidance, atol=1e-5, rtol=0)
+        fed = guidance
+        if conditioning == "latent":
+            fed = modules["latent"].encode(torch.from_numpy(guidance)).numpy()
+    store = store.with_labels(**{policy.column: fed.astype(np.float32)})
+    expected = policy.predict_action(_windows(store, 3)).numpy()
+    actions = np.concatenate([np.array(r.actions) for r in records])
+    np.testing.assert_allclose(actions, expected, atol=1e-5, rtol=0)
+
+    # Same seeds, same states (VaryingEnv ignores the actions): the cache departs from it.
+    cached = _rollout(policy, 3, 9, target=target, mode="cache", **modules)
+    gap = np.abs(np.concatenate([np.array(r.actions) for r in cached]) - actions).max()
+    assert gap > 1e-3
+
+
+def test_auto_mode_is_window_for_deeper_models_else_cache():
+    one, two = _policy(n_layer=1), _policy(n_layer=2)
+    assert TransformerActor(two, 2, rtg_target=1.0).mode == "window"
+    assert TransformerActor(one, 2, rtg_target=1.0).mode == "cache"
+    assert TransformerActor(one, 2, rtg_target=1.0, mode="window").mode == "window"
+    assert TransformerActor(two, 2, rtg_target=1.0, mode="cache").mode == "cache"
+    guided = _policy(n_layer=1, conditioning="guidance")
+    _, deep = _d2t2_modules("guidance")
+    assert TransformerActor(guided, 2, **deep).mode == "window"  # the guidance model is deep
+    with pytest.raises(Exception, match="evaluation mode"):
+        TransformerActor(one, 2, rtg_target=1.0, mode="exact")
 
 
 def test_same_seed_same_episodes_and_independent_of_num_envs():
@@ -290,6 +396,16 @@ def test_dt_m_uses_the_dataset_top_return_and_dt_t_the_best_of_the_grid(tailgate
     assert t.config_hash != m.config_hash
 
 
+def test_mode_is_resolved_into_the_config_and_its_hash(tailgate_dt, frozenlake_d2t2n):
+    kw = {"episodes": 2, "num_envs": 2, "seed": 1, "progress": False}
+    auto = evaluate_bundle(tailgate_dt, **kw)  # a 2-layer policy
+    assert auto.config["mode"] == "window"
+    assert evaluate_bundle(tailgate_dt, mode="window", **kw).config_hash == auto.config_hash
+    cache = evaluate_bundle(tailgate_dt, mode="cache", **kw)
+    assert cache.config["mode"] == "cache" and cache.config_hash != auto.config_hash
+    assert evaluate_bundle(frozenlake_d2t2n, **kw).config["mode"] == "cache"  # 1 layer each
+
+
 def test_evaluate_bundle_is_reproducible_and_writes_files(tailgate_dt, tmp_path):
     a = evaluate_bundle(tailgate_dt, episodes=5, num_envs=2, seed=7, progress=False)
     b = evaluate_bundle(load_bundle(tailgate_dt), episodes=5, num_envs=2, seed=7, progress=False)
@@ -329,6 +445,8 @@ def test_cli_evaluate_json_and_bad_inputs(frozenlake_d2t2n, tmp_path, capsys):
                 "--no-plots",
                 "--out",
                 str(tmp_path / "o"),
+                "--mode",
+                "window",
                 "--json",
             ]
         )
@@ -336,6 +454,7 @@ def test_cli_evaluate_json_and_bad_inputs(frozenlake_d2t2n, tmp_path, capsys):
     )
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["config"]["episodes"] == 2 and summary["config"]["seed"] == 5  # from manifest
+    assert summary["config"]["mode"] == "window"
     assert "return_mean" in summary["metrics"]
 
     pickled = tmp_path / "pickled"

@@ -47,6 +47,27 @@ def test_cache_reset_rows_equals_left_padding():
     torch.testing.assert_close(out, full[:, 5:], atol=TOL, rtol=0)
 
 
+@pytest.mark.parametrize("n_layer", [0, 1, 3])
+@pytest.mark.parametrize("padded", [False, True])
+def test_query_subset_equals_full_forward_sliced(n_layer, padded):
+    """forward(queries=s) (last block computes only those tokens) == forward()[:, s], values
+    and gradients: the trajectory model's training path relies on it."""
+    torch.manual_seed(4)
+    model = CausalTransformer(n_embd=16, n_layer=n_layer, n_head=2).eval()
+    x = torch.randn(3, 12, 16, requires_grad=True)
+    mask = torch.ones(3, 12, dtype=torch.bool)
+    if padded:
+        mask[0, :5] = False
+    states = slice(1, None, 3)
+    full = model(x, padding_mask=mask, window=8)[:, states]
+    part = model(x, padding_mask=mask, window=8, queries=states)
+    torch.testing.assert_close(part, full, atol=TOL, rtol=0)
+    weights = torch.randn_like(full)
+    (g_full,) = torch.autograd.grad((full * weights).sum(), x)
+    (g_part,) = torch.autograd.grad((part * weights).sum(), x)
+    torch.testing.assert_close(g_part, g_full, atol=TOL, rtol=0)
+
+
 def test_padding_is_invisible_and_finite():
     torch.manual_seed(2)
     model = CausalTransformer(n_embd=16, n_layer=2, n_head=2).eval()

@@ -91,7 +91,7 @@ def test_interrupted_stage_resumes_from_last_checkpoint(tmp_path, monkeypatch):
     overrides = ["stages.policy.trainer.max_steps=8"]
     with pytest.raises(RuntimeError, match="simulated crash"):
         run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
-    stage_dirs = list((tmp_path / "stages" / "policy").iterdir())
+    stage_dirs = [p for p in (tmp_path / "stages" / "policy").iterdir() if p.is_dir()]
     assert len(stage_dirs) == 1 and (stage_dirs[0] / "checkpoints" / "last.ckpt").is_file()
     assert not (stage_dirs[0] / "done.json").exists()
 

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from d2t2.errors import ConfigError, D2T2Error
+from d2t2.evaluation.modes import EVALUATION_MODES
 
 
 def parse_key_values(pairs: Sequence[str]) -> dict[str, str]:
@@ -29,6 +30,19 @@ def parse_key_values(pairs: Sequence[str]) -> dict[str, str]:
 def print_json_last(obj: object) -> None:
     """Print one JSON object as the last line of stdout (what ``--json`` promises)."""
     print(json.dumps(obj, sort_keys=True, default=str))
+
+
+def describe_metrics(metrics: dict[str, float]) -> str:
+    """One line of the headline evaluation metrics, for people."""
+    parts = [f"return {metrics['return_mean']:.3g} ± {metrics['return_se']:.2g}"]
+    if "normalized_score_mean" in metrics:
+        parts.append(f"normalised {metrics['normalized_score_mean']:.3g}")
+    for rate in ("success_rate", "crash_rate"):
+        if rate in metrics:
+            parts.append(f"{rate.split('_')[0]} {metrics[rate]:.1%}")
+    if "pct_optimal" in metrics:
+        parts.append(f"{metrics['pct_optimal']:.0f}% of optimal")
+    return ", ".join(parts)
 
 
 # --- handlers -------------------------------------------------------------------------------
@@ -110,6 +124,11 @@ def _run(args: argparse.Namespace) -> int:
         summary["mlflow"] = {"tracking_uri": tracked.uri, "run_id": tracked.run_id}
     if registered:
         summary["registered_model"] = {"name": registered.name, "version": registered.version}
+    if result.evaluation is not None:
+        summary["evaluation"] = {
+            "metrics": result.evaluation.metrics,
+            "directory": str(result.evaluation_dir),
+        }
     if args.json:
         print_json_last(summary)
     else:
@@ -117,6 +136,9 @@ def _run(args: argparse.Namespace) -> int:
             state = "cached" if r.cached else "trained"
             print(f"stage {name:<9} {state:<8} {r.directory}")
         print(f"bundle {result.bundle_path}")
+        if result.evaluation is not None:
+            print(f"evaluation {describe_metrics(result.evaluation.metrics)}")
+            print(f"evaluation results {result.evaluation_dir}")
         if tracked:
             print(f"mlflow run {tracked.run_id} at {tracked.uri}")
         if registered:
@@ -181,6 +203,44 @@ def _worker(args: argparse.Namespace) -> int:
     if args.json:
         print_json_last(summary(outcomes))
     return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from d2t2.sweep import load_sweep, run_sweep
+
+    spec = load_sweep(args.sweep_file)  # every check of the file runs before Ray starts
+    echo = (lambda line: print(line, file=sys.stderr)) if args.json else print
+    outcome = run_sweep(
+        spec,
+        address=args.address,
+        resume=args.resume,
+        fresh=args.fresh,
+        max_concurrent=args.max_concurrent,
+        echo=echo,
+    )
+    if args.json:
+        print_json_last(
+            {
+                "sweep": spec.name,
+                "parent_run_id": outcome.parent_run_id,
+                "trials": len(outcome.rows),
+                "failed": [
+                    {"trial_id": r["trial_id"], "error": r["error"]} for r in outcome.errors
+                ],
+                "interrupted": outcome.interrupted,
+                "elapsed_s": outcome.elapsed_s,
+                "files": {k: str(v) for k, v in outcome.files.items()},
+            }
+        )
+    else:
+        print(outcome.markdown)
+        for name, path in outcome.files.items():
+            print(f"{name}: {path}")
+        print(f"mlflow parent run {outcome.parent_run_id}")
+    if outcome.interrupted:
+        print(f"d2t2: sweep {spec.name} interrupted; continue it with --resume", file=sys.stderr)
+        return 130
+    return 1 if outcome.errors else 0
 
 
 # --- parser ---------------------------------------------------------------------------------
@@ -281,8 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="roll a policy bundle out on its env: metrics, per-episode records, plots",
         description=(
             "Evaluate MODEL (a local bundle folder, or an MLflow URI: models:/name@alias, "
-            "models:/name/3, runs:/...) with batched, KV-cached rollouts on a gymnasium vector "
-            "env. Unset options follow the bundle's evaluation config. Writes metrics.json, "
+            "models:/name/3, runs:/...) with batched rollouts on a gymnasium vector env. Unset "
+            "options follow the bundle's evaluation config. Writes metrics.json, "
             "episodes.json/.csv and PNG plots (see docs/evaluation.md)."
         ),
     )
@@ -301,6 +361,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--rtg-target", type=float, default=None, help="DT: the initial target")
     ev.add_argument(
         "--rtg-grid", default=None, metavar="X,Y,...", help="DT(t): best of these targets"
+    )
+    ev.add_argument(
+        "--mode",
+        choices=EVALUATION_MODES,
+        default="auto",
+        help=(
+            "window: recompute the last K steps every step (as in training); cache: rolling KV "
+            "cache (faster, exact only for 1-layer models); auto (default): window if the "
+            "policy or guidance model has more than one layer, else cache"
+        ),
     )
     ev.add_argument("--out", default=None, help="results folder (default under $D2T2_HOME)")
     ev.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -370,6 +440,36 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--no-progress", action="store_true", help="no progress bars")
     worker.add_argument("--json", action="store_true", help="print one JSON list as the last line")
     worker.set_defaults(handler=_worker)
+
+    sweep = commands.add_parser(
+        "sweep",
+        help="Ray Tune sweep of an experiment's hyperparameters, tracked in MLflow",
+        description=(
+            "Run the trials of a sweep file (sweeps/*.yaml, schema in docs/sweeps.md): one "
+            "pipeline run per point and seed, stages the swept keys do not touch trained once "
+            "and reused, every trial a child of the sweep's MLflow run; ends with the results "
+            "table (mean +- s.e. per value) as Markdown, CSV and a plot. Exit 1 if a trial "
+            "failed, 130 if interrupted (continue with --resume)."
+        ),
+    )
+    sweep.add_argument(
+        "sweep_file", metavar="SWEEP_FILE", help="a sweep file, or a name in sweeps/ (e.g. smoke)"
+    )
+    sweep.add_argument(
+        "--address", default=None, metavar="ADDR", help="an existing Ray cluster (default: local)"
+    )
+    again = sweep.add_mutually_exclusive_group()
+    again.add_argument(
+        "--resume", action="store_true", help="continue an interrupted sweep (Tuner.restore)"
+    )
+    again.add_argument(
+        "--fresh", action="store_true", help="discard an earlier run of this sweep, start over"
+    )
+    sweep.add_argument(
+        "--max-concurrent", type=int, default=None, metavar="N", help="trials at a time"
+    )
+    sweep.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    sweep.set_defaults(handler=_sweep)
 
     return parser
 

@@ -131,6 +131,10 @@ class ExperimentConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     registered_model_name: str | None = None
     description: str = ""
+    #: Intra-op threads for training. The stages' models are small: on a 2-core machine one
+    #: thread is faster than two (a second thread mostly adds contention); raise it for large
+    #: policies on many cores.
+    torch_threads: int = 1
 
 
 SCHEMAS = {

@@ -18,11 +18,12 @@ of training them again; an interrupted stage resumes from its ``last.ckpt``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,6 +71,9 @@ class PipelineResult:
     dataset_digest: str
     stages: dict[str, StageResult]
     bundle_path: Path
+    #: The policy's rollouts under the experiment's evaluation config (None: not evaluated).
+    evaluation: Any = None
+    evaluation_dir: Path | None = None
     #: The MLflow run and registered version (:class:`d2t2.tracking.PipelineTracking`).
     tracking: Any = None
 
@@ -108,8 +112,11 @@ def run_pipeline(
     smoke: bool = False,
     home: Path | None = None,
     progress: bool = True,
+    evaluate: bool = True,
+    register: bool = True,
 ) -> PipelineResult:
-    """Train every stage of the experiment's method (reusing cached ones), export a bundle."""
+    """Train every stage of the experiment's method (reusing cached ones), export a bundle,
+    evaluate it (``evaluate``), log the run to MLflow and register the bundle (``register``)."""
     import lightning as L
 
     quiet_lightning()
@@ -126,6 +133,9 @@ def run_pipeline(
     plain = to_plain(cfg)
     home = (home or d2t2_home()).resolve()
     L.seed_everything(cfg.seed, workers=True, verbose=False)
+    import torch
+
+    torch.set_num_threads(cfg.torch_threads)
 
     dataset_id = ensure_dataset(plain["data"])
     from d2t2.data.sources import load_trajectories
@@ -147,19 +157,46 @@ def run_pipeline(
         inputs = labels_digest(dm.trajectories)
         key = config_hash(stage_name, params, stage_plain["trainer"], digest, cfg.seed, inputs)
         directory = home / "stages" / stage_name / key
-        result = _train_or_load(
-            stage_name, params, stage_plain["trainer"], dm, directory, key, progress
-        )
-        results[stage_name] = result
-        _attach_stage_labels(stage_name, result, dm, plain)
+        # Concurrent sweep trials sharing a stage: one trains it, the others wait and load it.
+        with file_lock(directory):
+            result = _train_or_load(
+                stage_name, params, stage_plain["trainer"], dm, directory, key, progress
+            )
+            results[stage_name] = result
+            _attach_stage_labels(stage_name, result, dm, plain)
 
-    bundle_path = export_bundle(experiment, plain, store, dataset_id, digest, results, home)
-    result = PipelineResult(experiment, plain, dataset_id, digest, results, bundle_path)
     from d2t2.tracking import log_pipeline
 
-    # Logged and registered only now that the bundle exists: no half-registered version.
-    result.tracking = log_pipeline(result)
+    # Concurrent sweep trials can map to the same bundle and evaluation folders (both keyed by
+    # stage keys / evaluation settings only): one trial at a time exports, evaluates and logs.
+    with file_lock(home / "bundles" / experiment / "export"):
+        bundle_path = export_bundle(experiment, plain, store, dataset_id, digest, results, home)
+        result = PipelineResult(experiment, plain, dataset_id, digest, results, bundle_path)
+        if evaluate:
+            result.evaluation, result.evaluation_dir = evaluate_pipeline_bundle(
+                result, home, progress
+            )
+        # Logged and registered only now that the bundle exists: no half-registered version.
+        result.tracking = log_pipeline(result, register=register)
     return result
+
+
+def evaluate_pipeline_bundle(result: PipelineResult, home: Path, progress: bool):
+    """Roll the new bundle out under the experiment's evaluation config (docs/evaluation.md)."""
+    from d2t2.evaluation import evaluate_bundle, write_results
+
+    settings = result.config["evaluation"]
+    evaluation = evaluate_bundle(
+        result.bundle_path,
+        episodes=settings["episodes"],
+        num_envs=settings["num_envs"],
+        seed=settings["seed"],
+        rtg_grid=settings["rtg_targets"] or None,
+        progress=progress,
+    )
+    out = home / "evaluations" / result.experiment / evaluation.config_hash
+    write_results(evaluation, out)
+    return evaluation, out
 
 
 # --- the dataset -----------------------------------------------------------------------------
@@ -180,7 +217,9 @@ def ensure_dataset(data: dict[str, Any]) -> str:
     params = {k: str(v) for k, v in (data.get("recipe_params") or {}).items()}
     digest = config_hash(recipe, params, data.get("seed", 0), data.get("episodes"))[:10]
     dataset_id = f"d2t2/{recipe}-{digest}-v0"
-    if not (minari_root() / dataset_id / "data" / "metadata.json").is_file():
+    with file_lock(minari_root() / dataset_id):
+        if (minari_root() / dataset_id / "data" / "metadata.json").is_file():
+            return dataset_id
         make_dataset(
             recipe,
             dataset_id=dataset_id,
@@ -190,6 +229,17 @@ def ensure_dataset(data: dict[str, Any]) -> str:
             force=True,
         )
     return dataset_id
+
+
+@contextlib.contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``<path>.lock`` (processes on this machine, or on a shared
+    filesystem): concurrent trials of a sweep make a dataset or train a stage once."""
+    from filelock import FileLock
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock"):
+        yield
 
 
 def dataset_digest(store: Trajectories) -> str:
@@ -301,7 +351,7 @@ def _train_or_load(
     (directory / "params.json").write_text(json.dumps(params, indent=2, sort_keys=True))
     write_fit_config(directory, module_cls, params, trainer_cfg, dm)
     module = module_cls(**params)
-    trainer = _trainer(stage_name, trainer_cfg, directory, progress)
+    trainer = _trainer(stage_name, trainer_cfg, directory, progress, dm.batches_per_epoch)
     last = directory / "checkpoints" / "last.ckpt"
     trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
     module.eval()
@@ -351,7 +401,13 @@ def write_fit_config(directory: Path, module_cls, params, trainer_cfg, dm) -> Pa
     return path
 
 
-def _trainer(stage_name: str, trainer_cfg: dict[str, Any], directory: Path, progress: bool):
+def _trainer(
+    stage_name: str,
+    trainer_cfg: dict[str, Any],
+    directory: Path,
+    progress: bool,
+    batches_per_epoch: int,
+):
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
 
@@ -373,10 +429,11 @@ def _trainer(stage_name: str, trainer_cfg: dict[str, Any], directory: Path, prog
     val_every = trainer_cfg.get("val_check_interval")
     return L.Trainer(
         max_steps=max_steps,
-        max_epochs=-1,
+        # One batch is one update for every stage, so this many epochs hold the budget (and
+        # the progress bar can show "epoch i/n").
+        max_epochs=-(-int(trainer_cfg["max_steps"]) // batches_per_epoch),
         val_check_interval=val_every,
         check_val_every_n_epoch=None if val_every else 1,
-        limit_val_batches=1.0 if val_every else 0,
         accelerator=trainer_cfg["accelerator"],
         devices=trainer_cfg["devices"],
         precision=trainer_cfg["precision"],
@@ -422,7 +479,9 @@ def _attach_stage_labels(stage_name: str, result: StageResult, dm, plain: dict[s
     value    -> ``value`` V(s_t), ``q_value`` Q(s_t, a_t); then eq. 4 with ``gamma`` gives
                 ``guidance_target`` (recomputed every run: it depends on gamma, not on training)
     guidance -> ``guidance``: g_zeta's prediction at every step, from its own window (eq. 5)
-    latent   -> ``latent``: the VAE posterior mean of each step's guidance (eq. 7)
+    latent   -> ``latent``: the VAE posterior mean of each step's guidance (eq. 7), and
+                ``latent_target``: the posterior mean of each step's hindsight target G_t (the
+                D2T2 policy's training column when it is trained on the targets, docs/methods.md)
     """
     import torch
 
@@ -484,7 +543,13 @@ def _attach_stage_labels(stage_name: str, result: StageResult, dm, plain: dict[s
         columns = _cached_labels(
             path, lambda: {"latent": _batched(rows_of(guidance, module.encode), store.num_steps)}
         )
-        dm.attach_labels(latent=columns["latent"].astype(np.float32))
+        # The same encoder over the hindsight targets of eq. 4 (not cached: it follows gamma).
+        targets = store.labels["guidance_target"]
+        latent_target = _batched(rows_of(targets, module.encode), store.num_steps)
+        dm.attach_labels(
+            latent=columns["latent"].astype(np.float32),
+            latent_target=latent_target.astype(np.float32),
+        )
 
 
 # --- the bundle ------------------------------------------------------------------------------

@@ -120,8 +120,14 @@ def _translated(what: str, uri: str) -> Iterator[None]:
 
 
 def _client(uri: str):
+    import logging
+
     import mlflow
     from mlflow.tracking import MlflowClient
+
+    # A new sqlite store announces its schema migration at INFO on every process start.
+    for name in ("mlflow.store.db.utils", "alembic.runtime.migration"):
+        logging.getLogger(name).setLevel(logging.WARNING)
 
     # The fluent API (log_model, artifacts download) reads the global URI: keep both aligned.
     mlflow.set_tracking_uri(uri)
@@ -341,6 +347,12 @@ def log_pipeline(result: Any, *, register: bool = True) -> PipelineTracking:
                     client.log_inputs(stage_run.info.run_id, datasets=[dataset])
             sources = {n: r.info.run_id for n, r in stage_runs.items()}
             _log_curves(client, run_id, sources, "plots/training.png", only=lambda k: "loss" in k)
+            evaluation = getattr(result, "evaluation", None)
+            if evaluation is not None:
+                mlflow.log_metrics({f"eval/{k}": float(v) for k, v in evaluation.metrics.items()})
+                client.set_tag(run_id, "d2t2.evaluation.config_hash", evaluation.config_hash)
+                if result.evaluation_dir is not None:
+                    client.log_artifacts(run_id, str(result.evaluation_dir), "evaluation")
             manifest = json.loads((Path(result.bundle_path) / "manifest.json").read_text())
             client.log_dict(run_id, manifest, "bundle/manifest.json")
             name = plain.get("registered_model_name")
@@ -773,3 +785,109 @@ def delete_run(run_id: str) -> None:
     uri = tracking_uri()
     with _translated(f"deleting run {run_id}", uri):
         _client(uri).delete_run(run_id)
+
+
+# --- sweeps (d2t2.sweep) -------------------------------------------------------------------------
+
+SWEEP = "d2t2.sweep"
+TRIAL = "d2t2.sweep.trial"
+
+
+def start_sweep_run(name: str, params: Mapping[str, Any], spec_text: str) -> str:
+    """A sweep's parent run (experiment ``d2t2``, RUNNING until :func:`finish_sweep_run`): the
+    sweep settings as params and the sweep file as ``sweep.yaml``."""
+    uri = check_reachable()
+    with _translated(f"starting the MLflow run of sweep {name}", uri):
+        client = _client(uri)
+        experiment_id = _experiment_id(client, uri, TRAINING_EXPERIMENT)
+        tags = {KIND: "sweep", SWEEP: name, **code_version()}
+        run = client.create_run(experiment_id, tags=tags, run_name=f"sweep-{name}")
+        _log_params(client, run.info.run_id, params)
+        client.log_text(run.info.run_id, spec_text, "sweep.yaml")
+    return run.info.run_id
+
+
+def reopen_run(run_id: str) -> None:
+    """Mark a (resumed) sweep's parent run RUNNING again."""
+    uri = check_reachable()
+    with _translated(f"reopening run {run_id}", uri):
+        _client(uri).update_run(run_id, status="RUNNING")
+
+
+def adopt_trial_run(
+    parent_run_id: str, run_id: str, sweep: str, trial_id: str, point: Mapping[str, Any]
+) -> None:
+    """Make a trial's pipeline run a child of the sweep's run, tagged with its swept values."""
+    uri = check_reachable()
+    with _translated(f"tagging the trial run {run_id}", uri):
+        client = _client(uri)
+        client.set_tag(run_id, PARENT, parent_run_id)
+        client.set_tag(run_id, SWEEP, sweep)
+        client.set_tag(run_id, TRIAL, trial_id)
+        client.set_tag(run_id, "d2t2.sweep.point", json.dumps(dict(point), sort_keys=True))
+
+
+def log_failed_trial(
+    parent_run_id: str, sweep: str, trial_id: str, point: Mapping[str, Any], error: str
+) -> str:
+    """A FAILED child run of the sweep for a trial attempt that raised, with its error."""
+    uri = check_reachable()
+    with _translated(f"logging the failed trial {trial_id}", uri):
+        client = _client(uri)
+        experiment_id = _experiment_id(client, uri, TRAINING_EXPERIMENT)
+        tags = {
+            KIND: "trial",
+            PARENT: parent_run_id,
+            SWEEP: sweep,
+            TRIAL: trial_id,
+            "d2t2.sweep.point": json.dumps(dict(point), sort_keys=True),
+            ERROR: error[:5000],
+            **code_version(),
+        }
+        run = client.create_run(experiment_id, tags=tags, run_name=f"trial-{trial_id}")
+        client.set_terminated(run.info.run_id, "FAILED")
+    return run.info.run_id
+
+
+def finish_sweep_run(
+    run_id: str,
+    metrics: Mapping[str, float],
+    files: list[Path],
+    status: str = "FINISHED",
+    error: str | None = None,
+) -> None:
+    """Log the sweep's summary metrics and result files (under ``results/``), then end it."""
+    uri = check_reachable()
+    with _translated(f"finishing the sweep run {run_id}", uri):
+        client = _client(uri)
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        entries = [Metric(k, float(v), now, 0) for k, v in metrics.items()]
+        if entries:
+            client.log_batch(run_id, metrics=entries)
+        for path in files:
+            client.log_artifact(run_id, str(path), "results")
+        if error:
+            client.set_tag(run_id, ERROR, error[:5000])
+        client.set_terminated(run_id, status)
+
+
+def child_runs(parent_run_id: str) -> list[dict[str, Any]]:
+    """The runs whose parent is ``parent_run_id``: id, status, tags and metrics of each."""
+    uri = check_reachable()
+    with _translated(f"listing the children of run {parent_run_id}", uri):
+        client = _client(uri)
+        experiment_id = client.get_run(parent_run_id).info.experiment_id
+        runs = client.search_runs(
+            [experiment_id], filter_string=f"tags.`{PARENT}` = '{parent_run_id}'", max_results=5000
+        )
+    return [
+        {
+            "run_id": r.info.run_id,
+            "status": r.info.status,
+            "tags": dict(r.data.tags),
+            "metrics": dict(r.data.metrics),
+        }
+        for r in runs
+    ]

@@ -8,6 +8,12 @@ The conditioning of return-conditioned policies (method ``dt``) is chosen here:
   DT(t), *tuned on the evaluation environment itself* (an optimistic protocol, reported as
   such: ``mode = "dt(t)"``, the grid's scores in :attr:`EvaluationResult.grid`);
 * else DT(m): the dataset's top episode return (manifest ``dataset.return_max``).
+
+``mode`` (:mod:`d2t2.evaluation.modes`) chooses how the transformers see
+their context: ``"window"`` recomputes the last K steps every step (what training and the
+guidance labels saw), ``"cache"`` steps a rolling KV cache (faster; identical only for 1-layer
+models); ``"auto"`` takes ``"window"`` whenever the two differ (policy or guidance model with
+``n_layer > 1``). The resolved mode is part of :attr:`EvaluationResult.config` and its hash.
 """
 
 from __future__ import annotations
@@ -23,9 +29,11 @@ from pathlib import Path
 from typing import Any
 
 from d2t2.errors import ConfigError, ModelError
+from d2t2.evaluation.modes import EvaluationMode
 
 #: Bumped when the engine's semantics change, so old and new results never share a hash.
-ENGINE_VERSION = 1
+#: 2: window recompute ("mode") is the default for transformers with n_layer > 1.
+ENGINE_VERSION = 2
 
 
 @dataclass
@@ -106,12 +114,13 @@ def evaluate_bundle(
     env_kwargs: dict[str, Any] | None = None,
     rtg_target: float | None = None,
     rtg_grid: Sequence[float] | None = None,
+    mode: EvaluationMode = "auto",
     progress: bool = True,
 ) -> EvaluationResult:
     """Roll the bundle's policy out for exactly ``episodes`` episodes on ``num_envs`` parallel
     sub-environments of its env (or ``env_id``), seeded from ``seed``; see docs/evaluation.md."""
     from d2t2.evaluation.metrics import compute_metrics, episode_records, frozenlake_optimum
-    from d2t2.evaluation.policies import action_spec_of, make_actor, obs_dim_of
+    from d2t2.evaluation.policies import action_spec_of, bundle_mode, make_actor, obs_dim_of
     from d2t2.evaluation.rollout import (
         ActionAdapter,
         ObservationAdapter,
@@ -127,6 +136,7 @@ def evaluate_bundle(
     bundle = _load(bundle_or_path)
     resolved_id, kwargs, max_steps = _env_settings(bundle, env_id, env_kwargs)
     conditioning = _conditioning(bundle, rtg_target, rtg_grid)
+    resolved_mode = bundle_mode(bundle, mode)
     config = {
         "engine": ENGINE_VERSION,
         "episodes": episodes,
@@ -136,6 +146,7 @@ def evaluate_bundle(
         "env_kwargs": kwargs,
         "max_episode_steps": max_steps,
         "conditioning": conditioning,
+        "mode": resolved_mode,
     }
 
     make = make_env_fn(resolved_id, kwargs, max_steps)
@@ -153,7 +164,7 @@ def evaluate_bundle(
         envs = make_vector_env(make, num_envs)
         try:
             for target in targets:
-                actor = make_actor(bundle, num_envs, rtg_target=target)
+                actor = make_actor(bundle, num_envs, rtg_target=target, mode=mode)
                 records = run_episodes(
                     envs,
                     actor,

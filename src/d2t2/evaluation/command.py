@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         env_kwargs=parse_env_kwargs(args.env_kwarg),
         rtg_target=args.rtg_target,
         rtg_grid=parse_grid(args.rtg_grid),
+        mode=args.mode,
         progress=not args.no_progress,
     )
     name = bundle.manifest.get("experiment") or bundle.path.name
@@ -76,7 +77,11 @@ def run(args: argparse.Namespace) -> int:
         summary = {**result.to_json(), "model": args.model, "files": written}
         print(json.dumps(summary, sort_keys=True, default=str))
         return 0
-    print(f"{name} ({bundle.method}) on {result.config['env_id']}, config {result.config_hash}")
+    mode = result.config["mode"]
+    print(
+        f"{name} ({bundle.method}) on {result.config['env_id']}"
+        f"{f', {mode} mode' if mode else ''}, config {result.config_hash}"
+    )
     for key, value in result.metrics.items():
         print(f"  {key:<24} {value:.6g}")
     for row in result.grid:

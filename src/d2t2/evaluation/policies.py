@@ -1,16 +1,19 @@
-"""One batched, incremental actor per method (paper Algorithm 2 and its baselines).
+"""One batched actor per method (paper Algorithm 2 and its baselines).
 
 The rollout engine (:mod:`d2t2.evaluation.rollout`) drives every actor through three calls per
 environment step, for all ``B`` sub-environments at once:
 
 * :meth:`Actor.begin` ``(rows)`` - these rows start a new episode: forget their history
-  (KV-cache rows are masked out with :meth:`d2t2.nn.KVCache.reset_rows`, the return-to-go is
-  reset to the target);
+  (window rows are cleared to padding, KV-cache rows masked out with
+  :meth:`d2t2.nn.KVCache.reset_rows`, the return-to-go is reset to the target);
 * :meth:`Actor.act` ``(observations, timesteps)`` - a_t for every row (discrete: int64 (B,);
   continuous: the policy's tanh mean in [-1, 1], (B, A));
 * :meth:`Actor.record` ``(actions, timesteps, rewards)`` - the action actually taken goes into
-  the policy's cache (the next step's ``(cond, s, a)`` context) and the rewards decrement DT's
-  return-to-go.
+  the policy's context (the next step's ``(cond, s, a)`` history) and the rewards decrement
+  DT's return-to-go.
+
+Modes: the transformers run in one of :mod:`d2t2.evaluation.modes` (``"window"`` on a
+:class:`StepHistory` shared by the guidance model and the policy, ``"cache"`` on KV caches).
 
 Conditioning per method (what the policy's conditioning token receives at step t):
 
@@ -20,7 +23,7 @@ method   conditioning
 bc       none
 dt       return-to-go: ``target - sum of rewards so far`` (DT(m): dataset's top return)
 vdt      V(s_t) from the bundle's IQL value module
-d2t2-n   G_t = g_zeta(s_{t-k..t}) from the guidance module's own KV cache
+d2t2-n   G_t = g_zeta(s_{t-k..t}), the guidance module over the same mode's context
 d2t2     the VAE posterior mean of G_t (latent module ``encode``)
 iql      no transformer: the IQL actor's greedy action ``value.act(s_t)``
 =======  =================================================================================
@@ -37,8 +40,75 @@ import numpy as np
 import torch
 
 from d2t2.errors import ModelError
+from d2t2.evaluation.modes import EvaluationMode, resolve_mode
 
 TRANSFORMER_METHODS = ("bc", "dt", "vdt", "d2t2-n", "d2t2")
+
+
+class StepHistory:
+    """The last ``K`` steps of every row, kept as a left-padded window batch.
+
+    Preallocated tensors ``(B, K, ...)`` under the window-batch keys of docs/INTERFACES.md
+    (``observations`` raw, ``actions``, ``timesteps``, ``mask`` and the conditioning
+    ``column``, raw units). :meth:`push` shifts every row left by one step and writes step t at
+    position K-1; a row that :meth:`begin` cleared holds padding (zeros, ``mask`` False,
+    timestep 0) until its new episode's steps push it out, exactly like
+    :func:`d2t2.data.windows.gather_windows`. :meth:`window` ``(k)`` is the batch of the last
+    ``k <= K`` steps, so models with different context lengths share one history.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        context_length: int,
+        obs_dim: int,
+        discrete_actions: bool,
+        action_dim: int,
+        column: str | None = None,
+    ) -> None:
+        B, K = int(num_envs), int(context_length)
+        self.context_length = K
+        self.column = column
+        self.columns: dict[str, torch.Tensor] = {
+            "observations": torch.zeros(B, K, obs_dim),
+            "actions": (
+                torch.zeros(B, K, dtype=torch.int64)
+                if discrete_actions
+                else torch.zeros(B, K, action_dim)
+            ),
+            "timesteps": torch.zeros(B, K, dtype=torch.int64),
+            "mask": torch.zeros(B, K, dtype=torch.bool),
+        }
+
+    def begin(self, rows: torch.Tensor) -> None:
+        """Clear the rows where ``rows`` (B,) is True to padding (out of place, so it works in
+        and out of inference mode)."""
+        for name, x in self.columns.items():
+            keep = ~rows.view(-1, *([1] * (x.dim() - 1)))
+            self.columns[name] = x * keep if x.dtype != torch.bool else x & keep
+
+    def push(self, observations: torch.Tensor, timesteps: torch.Tensor) -> None:
+        """Step t of every row: shift left by one, then s_t and t at position K-1. The action
+        and conditioning slots of step t stay zero until :meth:`set`."""
+        for name, x in self.columns.items():
+            x = torch.roll(x, -1, dims=1)
+            x[:, -1] = 0
+            self.columns[name] = x
+        self.columns["observations"][:, -1] = observations
+        self.columns["timesteps"][:, -1] = timesteps
+        self.columns["mask"][:, -1] = True
+
+    def set(self, name: str, values: torch.Tensor) -> None:
+        """Step t's ``actions`` (once taken) or conditioning column (once computed; the first
+        call allocates the column with the shape of ``values``)."""
+        if name not in self.columns:
+            B, K = self.columns["mask"].shape
+            self.columns[name] = torch.zeros(B, K, *values.shape[1:], dtype=values.dtype)
+        self.columns[name][:, -1] = values
+
+    def window(self, k: int) -> dict[str, torch.Tensor]:
+        """The window batch of each row's last ``k`` steps (B, k, ...)."""
+        return {name: x[:, -k:] for name, x in self.columns.items()}
 
 
 class Actor:
@@ -68,7 +138,9 @@ class IQLActor(Actor):
 
 
 class TransformerActor(Actor):
-    """A DT-family policy stepped on its KV cache, with a method-specific conditioning."""
+    """A DT-family policy with a method-specific conditioning, stepped in ``mode`` (module
+    docstring): on one :class:`StepHistory` shared with the guidance model (``"window"``) or
+    on KV caches of their own (``"cache"``)."""
 
     def __init__(
         self,
@@ -79,24 +151,49 @@ class TransformerActor(Actor):
         value=None,
         guidance=None,
         latent=None,
+        mode: EvaluationMode = "auto",
     ) -> None:
         self.policy = policy
         self.kind = policy.conditioning
-        self.cache = policy.new_cache()
+        self.mode = resolve_mode(mode, policy, guidance)
         self.rtg_target = rtg_target
         self.value = value
         self.guidance_model = guidance
-        self.guidance_cache = guidance.new_cache() if guidance is not None else None
         self.latent = latent
         self.rtg = torch.full((num_envs,), float(rtg_target or 0.0))
+        self.cache = self.guidance_cache = self.history = None
+        if self.mode == "cache":
+            self.cache = policy.new_cache()
+            self.guidance_cache = guidance.new_cache() if guidance is not None else None
+        else:
+            hp = policy.hparams
+            contexts = [m.hparams.context_length for m in (policy, guidance) if m is not None]
+            self.history = StepHistory(
+                num_envs,
+                max(contexts),
+                hp.obs_dim,
+                hp.discrete_actions,
+                hp.action_dim,
+                column=None if self.kind == "none" else policy.column,
+            )
 
     def begin(self, rows: np.ndarray) -> None:
         mask = torch.from_numpy(np.asarray(rows, dtype=bool))
-        self.cache.reset_rows(mask)
-        if self.guidance_cache is not None:
-            self.guidance_cache.reset_rows(mask)
+        if self.history is not None:
+            self.history.begin(mask)
+        else:
+            self.cache.reset_rows(mask)
+            if self.guidance_cache is not None:
+                self.guidance_cache.reset_rows(mask)
         if self.rtg_target is not None:
             self.rtg[mask] = float(self.rtg_target)
+
+    def _guidance(self, obs: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """G_t = g_zeta(s_{t-k..t}) (eq. 5), raw observation space."""
+        if self.history is None:
+            return self.guidance_model.observe(self.guidance_cache, obs, timesteps)
+        k = self.guidance_model.hparams.context_length
+        return self.guidance_model.predict_guidance(self.history.window(k))
 
     def _conditioning(self, obs: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor | None:
         if self.kind == "none":
@@ -105,18 +202,27 @@ class TransformerActor(Actor):
             return self.rtg
         if self.kind == "value":
             return self.value.value(obs)
-        # guidance / latent: g_zeta steps on its own cache of states (eq. 5).
-        self.guidance = self.guidance_model.observe(self.guidance_cache, obs, timesteps)
+        self.guidance = self._guidance(obs, timesteps)
         if self.kind == "latent":
             return self.latent.encode(self.guidance)
         return self.guidance
 
     def act(self, observations: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        if self.history is None:
+            cond = self._conditioning(observations, timesteps)
+            return self.policy.observe(self.cache, observations, timesteps, cond)
+        self.history.push(observations, timesteps)
         cond = self._conditioning(observations, timesteps)
-        return self.policy.observe(self.cache, observations, timesteps, cond)
+        if cond is not None:
+            self.history.set(self.history.column, cond)
+        k = self.policy.hparams.context_length
+        return self.policy.predict_action(self.history.window(k))
 
     def record(self, actions: torch.Tensor, timesteps: torch.Tensor, rewards: np.ndarray) -> None:
-        self.policy.append_action(self.cache, actions, timesteps)
+        if self.history is None:
+            self.policy.append_action(self.cache, actions, timesteps)
+        else:
+            self.history.set("actions", actions)
         if self.kind == "rtg":
             # DT: the target shrinks by every reward collected (Chen et al., 2021, Algorithm 1).
             self.rtg -= torch.as_tensor(rewards, dtype=torch.float32)
@@ -132,7 +238,19 @@ def _module(bundle, name: str):
     return module
 
 
-def make_actor(bundle, num_envs: int, rtg_target: float | None = None) -> Actor:
+def bundle_mode(bundle, mode: EvaluationMode = "auto") -> str | None:
+    """The resolved mode ``bundle``'s actor runs in; None for IQL (no transformer)."""
+    if bundle.method not in TRANSFORMER_METHODS:
+        resolve_mode(mode)  # still reject a bad name
+        return None
+    policy = _module(bundle, "policy")
+    guided = policy.conditioning in ("guidance", "latent")
+    return resolve_mode(mode, policy, _module(bundle, "guidance") if guided else None)
+
+
+def make_actor(
+    bundle, num_envs: int, rtg_target: float | None = None, mode: EvaluationMode = "auto"
+) -> Actor:
     """The actor for ``bundle``'s method; ``rtg_target`` is required for DT only."""
     method = bundle.method
     if method == "iql":
@@ -140,7 +258,7 @@ def make_actor(bundle, num_envs: int, rtg_target: float | None = None) -> Actor:
     if method not in TRANSFORMER_METHODS:
         raise ModelError(f"{bundle.path}: unknown method {method!r} in the manifest")
     policy = _module(bundle, "policy")
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"mode": mode}
     if policy.conditioning == "rtg":
         if rtg_target is None:
             raise ValueError("a return-conditioned policy needs rtg_target")
@@ -168,4 +286,13 @@ def action_spec_of(bundle) -> tuple[bool, int]:
     return bool(module.hparams.discrete_actions), int(module.hparams.action_dim)
 
 
-__all__ = ["Actor", "IQLActor", "TransformerActor", "action_spec_of", "make_actor", "obs_dim_of"]
+__all__ = [
+    "Actor",
+    "IQLActor",
+    "StepHistory",
+    "TransformerActor",
+    "action_spec_of",
+    "bundle_mode",
+    "make_actor",
+    "obs_dim_of",
+]

@@ -10,7 +10,8 @@ do not depend on ``num_envs`` (up to float rounding of batched matrix products).
 Autoreset. The vector env runs with ``AutoresetMode.DISABLED``: the engine resets exactly the
 sub-envs that finished, with the seeds of their next episodes (``reset(seed=[...],
 options={"reset_mask": done})``), so no transition of an old episode ever leaks into a new one,
-and the actor's KV-cache rows of those sub-envs are reset at the same moment.
+and the actor's context rows of those sub-envs (its window history or KV cache, see
+:mod:`d2t2.evaluation.modes`) are reset at the same moment.
 
 Observations are flattened exactly as the data layer did for training
 (:func:`d2t2.data.trajectories.flatten_observations`: Dict keys concatenated, Discrete

@@ -30,7 +30,8 @@ receptive field of the cached model is ``n_layer`` windows deep, as in sliding-w
 of Mistral / Transformer-XL). Before the window fills (``t < K``), and for ``n_layer == 1`` at
 every step, both are identical (tested). Callers that
 need DT's exact semantics recompute the window with ``forward`` (cheap for small ``K``, and
-batched over environments); callers that want O(window) per step use the cache.
+batched over environments: the evaluation engine's default ``"window"`` mode for deeper
+models, :mod:`d2t2.evaluation.modes`); callers that want O(window) per step use the cache.
 """
 
 from __future__ import annotations
@@ -114,11 +115,21 @@ class CausalSelfAttention(nn.Module):
         x: torch.Tensor,
         attn_mask: torch.Tensor | None,
         past: tuple[torch.Tensor, torch.Tensor] | None = None,
+        queries: slice | None = None,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        """``attn_mask``: bool (B, 1, L, L_past + L), True = may attend; None = plain causal."""
+        """``attn_mask``: bool (B, 1, Lq, L_past + L), True = may attend; None = plain causal.
+        ``queries``: only these token positions of x query (keys/values still come from every
+        token); the output is then (B, Lq, C) and ``attn_mask`` must have those rows only."""
         B, L, C = x.shape
-        q, k, v = self.c_attn(x).split(C, dim=2)
-        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
+        if queries is None:
+            q, k, v = self.c_attn(x).split(C, dim=2)
+        else:  # the same projection, split by rows of the weight: q only where needed
+            w, b = self.c_attn.weight, self.c_attn.bias
+            q = F.linear(x[:, queries], w[:C], b[:C])
+            k, v = F.linear(x, w[C:], b[C:]).split(C, dim=2)
+        Lq = q.shape[1]
+        q = q.view(B, Lq, self.n_head, C // self.n_head).transpose(1, 2)
+        k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in (k, v))
         # (B, nh, L, hs)
         if past is not None:
             k = torch.cat([past[0], k], dim=2)  # (B, nh, L_past + L, hs)
@@ -130,8 +141,8 @@ class CausalSelfAttention(nn.Module):
             attn_mask=attn_mask,
             dropout_p=self.dropout if self.training else 0.0,
             is_causal=attn_mask is None,
-        )  # (B, nh, L, hs)
-        y = y.transpose(1, 2).contiguous().view(B, L, C)  # (B, L, C)
+        )  # (B, nh, Lq, hs)
+        y = y.transpose(1, 2).contiguous().view(B, Lq, C)  # (B, Lq, C)
         return self.resid_dropout(self.c_proj(y)), (k, v)
 
 
@@ -150,8 +161,12 @@ class Block(nn.Module):
         self.attn.c_proj.is_residual_proj = True
         self.mlp_dropout = nn.Dropout(dropout)
 
-    def forward(self, x, attn_mask, past=None):
-        a, kv = self.attn(self.ln_1(x), attn_mask, past)
+    def forward(self, x, attn_mask, past=None, queries=None):
+        """``queries`` (a slice of token positions): compute outputs only there (see
+        :meth:`CausalSelfAttention.forward`); returns (B, Lq, C)."""
+        a, kv = self.attn(self.ln_1(x), attn_mask, past, queries)
+        if queries is not None:
+            x = x[:, queries]
         x = x + a
         x = x + self.mlp_dropout(self.mlp(self.ln_2(x)))
         return x, kv
@@ -201,18 +216,29 @@ class CausalTransformer(nn.Module):
         x: torch.Tensor,
         padding_mask: torch.Tensor | None = None,
         window: int | None = None,
+        queries: slice | None = None,
     ) -> torch.Tensor:
         """x: (B, L, C); padding_mask: bool (B, L), True on real tokens; window: band in tokens.
-        Returns (B, L, C)."""
+        Returns (B, L, C), or (B, Lq, C) = ``forward(x, ...)[:, queries]`` when ``queries`` (a
+        slice of token positions) is given: the last block then computes its queries,
+        attention output, MLP and the final LayerNorm only there (its keys/values, and every
+        earlier block, still cover all tokens), which saves ~2/3 of the last block's work
+        when one token in three is needed (the trajectory model's state tokens)."""
         L = x.shape[1]
-        if padding_mask is None and (window is None or window >= L):
+        if padding_mask is None and (window is None or window >= L) and queries is None:
             mask = None  # plain causal: SDPA's fused is_causal path
         else:
             pos = torch.arange(L, device=x.device)
             mask = band_mask(pos, pos, window, padding_mask)
         x = self.drop(x)
-        for block in self.blocks:
-            x, _ = block(x, mask)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            if queries is not None and i == last:
+                x, _ = block(x, mask[:, :, queries], queries=queries)
+            else:
+                x, _ = block(x, mask)
+        if queries is not None and not self.blocks:
+            x = x[:, queries]
         return self.ln_f(x)
 
     def new_cache(self, window: int | None = None) -> KVCache:
@@ -295,9 +321,8 @@ class TrajectoryTransformer(nn.Module):
         tokens = self.embed(observations, timesteps, actions, cond)  # (B, K * n, C)
         n = self.embed.tokens_per_step
         padding = None if mask is None else mask.repeat_interleave(n, dim=1)  # (B, K * n)
-        h = self.transformer(tokens, padding, window=self.window)  # (B, K * n, C)
-        B, K = timesteps.shape
-        return h.view(B, K, n, -1)[:, :, self.embed.state_index]  # (B, K, C)
+        states = slice(self.embed.state_index, None, n)  # the state token of every step
+        return self.transformer(tokens, padding, window=self.window, queries=states)  # (B, K, C)
 
     def new_cache(self) -> KVCache:
         return self.transformer.new_cache(window=self.window)
