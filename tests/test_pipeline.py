@@ -138,6 +138,13 @@ def test_run_cli_and_fit_cli_retrain_a_stage(tmp_path, monkeypatch, capsys):
     assert set(summary["stages"]) == {"value", "policy"}
     fit_yaml = f"{summary['stages']['policy']['directory']}/fit.yaml"
     assert main(["fit", "--config", fit_yaml, "--trainer.max_steps", "2"]) == 0
+    import mlflow
+
+    client = mlflow.MlflowClient()
+    fit_runs = client.search_runs([client.get_experiment_by_name("d2t2-fit").experiment_id])
+    assert len(fit_runs) == 1 and "train/loss" in fit_runs[0].data.metrics
+    artifacts = [a.path for a in client.list_artifacts(fit_runs[0].info.run_id, "config")]
+    assert artifacts == ["config/fit.yaml"]
     assert main(["run", "no-such-experiment"]) == 2
     assert "no-such-experiment" in capsys.readouterr().err
 

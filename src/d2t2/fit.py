@@ -82,13 +82,24 @@ def run_fit_cli(argv: Sequence[str]) -> int:
     from d2t2.stages.common import StageModule
 
     torch.set_flush_denormal(True)  # Adam's moments go denormal on CPUs and slow steps ~5x
-    LightningCLI(
+
+    class StageCLI(LightningCLI):
+        def before_fit(self) -> None:
+            # Lightning's default logger (TensorBoard/CSV) becomes the MLflow run every d2t2
+            # fit is tracked in; a logger the user chose with --trainer.logger is left alone.
+            if self.config[self.subcommand]["trainer"].get("logger") in (None, True):
+                from d2t2.tracking import fit_logger
+
+                text = self.parser.dump(self.config, skip_none=False)
+                self.trainer.logger = fit_logger(type(self.model).__name__, text)
+
+    StageCLI(
         StageModule,
         TrajectoryDataModule,
         subclass_mode_model=True,
         args=[subcommand, *args],
         parser_kwargs={"parser_mode": "omegaconf", "prog": "d2t2 fit"},
-        save_config_kwargs={"overwrite": True},
+        save_config_callback=None,  # the resolved config goes to the MLflow run instead
         auto_configure_optimizers=False,
         seed_everything_default=0,
     )

@@ -44,6 +44,7 @@ from d2t2.errors import D2T2Error, ModelError, TrackingError
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TRAINING_EXPERIMENT = "d2t2"
 EVALUATION_EXPERIMENT = "d2t2-evaluation"
+FIT_EXPERIMENT = "d2t2-fit"
 MODEL_NAME_IN_RUN = "policy"
 HEALTH_TIMEOUT_S = 3.0
 #: The MLflow API's limits: 100 params per batch, 6000 characters per param value.
@@ -203,6 +204,19 @@ def stage_logger(stage_name: str, trainer_cfg: Mapping[str, Any], directory: Pat
         stage_yaml["trainer"] = dict(trainer_cfg)
         client.log_text(run_id, yaml.safe_dump(stage_yaml, sort_keys=False), "config/stage.yaml")
     return _stage_logger_class()(tracking_uri=uri, run_id=run_id)
+
+
+def fit_logger(model_name: str, config_yaml: str):
+    """The MLflow logger of a ``d2t2 fit`` (LightningCLI) run: experiment ``d2t2-fit`` on the
+    tracking URI, with the resolved LightningCLI config logged as ``config/fit.yaml``."""
+    uri = check_reachable()
+    with _translated(f"starting the MLflow run of `d2t2 fit` ({model_name})", uri):
+        client = _client(uri)
+        experiment_id = _experiment_id(client, uri, FIT_EXPERIMENT)
+        tags = {KIND: "fit", STAGE: model_name, **code_version()}
+        run = client.create_run(experiment_id, tags=tags, run_name=f"fit-{model_name}")
+        client.log_text(run.info.run_id, config_yaml, "config/fit.yaml")
+    return _stage_logger_class()(tracking_uri=uri, run_id=run.info.run_id)
 
 
 @functools.cache
