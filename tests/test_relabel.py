@@ -36,8 +36,12 @@ def test_matches_brute_force_exactly_with_ties_and_negatives(values, gamma):
 
 @settings(max_examples=200, deadline=None)
 @given(
-    values=st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=2, max_size=60),
-    gamma=st.floats(0.05, 1.0),
+    # No subnormals: training tests in the same process flush denormals (torch.set_flush_denormal),
+    # and hypothesis refuses to generate them then.
+    values=st.lists(
+        st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=False), min_size=2, max_size=60
+    ),
+    gamma=st.floats(0.05, 1.0, allow_subnormal=False),
 )
 def test_picks_a_maximiser_for_any_gamma(values, gamma):
     v = np.array(values)
