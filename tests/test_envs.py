@@ -22,7 +22,7 @@ from d2t2.envs.frozenlake import (
     resolve_desc,
     transition_model,
 )
-from d2t2.envs.gambling import GAMBLE, SURE, GamblingEnv
+from d2t2.envs.gambling import GAMBLE, OUTCOMES, SURE, GamblingEnv
 from d2t2.envs.outcomes import episode_outcome, outcome_rates
 from d2t2.envs.tailgate import TailgateEnv
 
@@ -210,7 +210,7 @@ def test_tailgate_seeding_and_render():
 
 
 def test_gambling_expectations_and_outcomes():
-    env = GamblingEnv()
+    env = GamblingEnv(reveal_outcome=False)  # the step-index-only variant
     assert env.gamble_expectation == pytest.approx(-5.0)
     assert env.expected_return(0.0) == pytest.approx(3.0)
     assert env.expected_return(0.5) == pytest.approx(-6.0)
@@ -224,8 +224,35 @@ def test_gambling_expectations_and_outcomes():
         _, rewards, _, _ = run_episode(env, lambda o: GAMBLE)
         seen.update(rewards.tolist())
     assert seen == {5.0, -15.0}
-    made = gym.make(GAMBLING_ID, steps=2)
+    made = gym.make(GAMBLING_ID, steps=2, reveal_outcome=False)
     assert made.observation_space.shape == (3,)
+
+
+def test_gambling_reveals_outcomes_and_pays_them_a_step_later():
+    env = GamblingEnv()  # reveal_outcome=True is the default
+    assert env.observation_space.shape == (3 + 2 + len(OUTCOMES),)
+    obs, rewards, terminated, infos = run_episode(env, lambda o: SURE, seed=0)
+    # step 0 pays nothing, each decision is paid on the next step, the pay-out step pays the last
+    assert terminated and rewards.tolist() == [0.0, 1.0, 1.0, 1.0]
+    assert infos[-1]["outcome"] == "success" and len(obs) == env.episode_length + 1 == 5
+    steps, pending = obs[:, :5], obs[:, 5:]
+    np.testing.assert_array_equal(steps, np.eye(5, dtype=np.float32))
+    names = [OUTCOMES[i] for i in pending.argmax(1)]
+    assert names == ["none", "sure", "sure", "sure", "none"] and (pending.sum(1) == 1).all()
+    # a gamble's outcome is visible in the next state and its reward follows on the next step
+    env.reset(seed=0)
+    seen = set()
+    for _ in range(100):
+        obs, rewards, _, infos = run_episode(env, lambda o: GAMBLE)
+        for t in range(3):
+            outcome = OUTCOMES[int(obs[t + 1, 5:].argmax())]
+            assert outcome in ("won", "lost") and infos[t]["gambled"]
+            assert rewards[t + 1] == {"won": 5.0, "lost": -15.0}[outcome]
+            seen.add(outcome)
+        assert not infos[3]["gambled"]  # the pay-out step's action is ignored
+    assert seen == {"won", "lost"}
+    assert env.expected_return(0.0) == pytest.approx(3.0)
+    check_env(GamblingEnv(steps=2), skip_render_check=True)
 
 
 # --- outcomes -------------------------------------------------------------------------------

@@ -1,20 +1,24 @@
 # Task base: the gambling MDP, where the luckiest return (the gamble's +5) has the worst
-# expectation (-5 against a sure +1). DT conditioned on the top return gambles; a value does not.
-description: Gambling MDP, 3 decisions, uniform behaviour
+# expectation (-5 against a sure +1). DT conditioned on the top return gambles; a value does not
+# (tests/test_thesis.py; D2T2's result and why: docs/methods.md).
+description: Gambling MDP, 3 decisions, outcomes visible, uniform behaviour
 method: d2t2
 gamma: 0.85
 env:
   config: gambling
   kwargs:
     steps: ${data.recipe_params.steps}
+    reveal_outcome: ${data.recipe_params.reveal_outcome}
 data: gambling
 stages:
   value:
     config: value
     params:
       hidden_dim: 64
+      # V close to the best in-sample Q: VDT is evaluated on V (docs/methods.md, deviation 1)
+      expectile: 0.99
     trainer:
-      max_steps: 2000
+      max_steps: 3000
   guidance:
     config: guidance
     params:
@@ -33,8 +37,10 @@ stages:
       n_embd: 32
       n_layer: 2
       n_head: 2
+      dropout: 0.0
     trainer:
-      max_steps: 1000
+      # DT needs ~3000 steps (dropout 0) to learn its rtg conditioning here (docs/methods.md)
+      max_steps: 3000
 evaluation:
   episodes: 200
   num_envs: 20

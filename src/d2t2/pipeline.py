@@ -194,7 +194,10 @@ def evaluate_pipeline_bundle(result: PipelineResult, home: Path, progress: bool)
         rtg_grid=settings["rtg_targets"] or None,
         progress=progress,
     )
-    out = home / "evaluations" / result.experiment / evaluation.config_hash
+    # keyed by the bundle too: trials of a sweep evaluate different bundles of one experiment
+    out = (
+        home / "evaluations" / result.experiment / result.bundle_path.name / evaluation.config_hash
+    )
     write_results(evaluation, out)
     return evaluation, out
 

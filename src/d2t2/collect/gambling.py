@@ -2,7 +2,9 @@
 
 Uniform behaviour makes every action sequence and every gamble outcome appear, so the dataset
 holds both the luckiest returns (all gambles won) and the losses that make gambling bad in
-expectation: return-conditioning is misled, a learned value function is not.
+expectation: return-conditioning is misled, a learned value function is not. With
+``reveal_outcome`` (the default) each outcome is visible in the next state and paid a step later
+(see :mod:`d2t2.envs.gambling`).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ class GamblingParams:
     win: float = 5.0
     lose: float = -15.0
     p_win: float = 0.5
+    reveal_outcome: bool = True
 
     def problems(self) -> dict[str, str]:
         out = {}
@@ -50,6 +53,7 @@ def _collect(params: GamblingParams, seed: int, episodes: int, advance) -> Colle
         win=params.win,
         lose=params.lose,
         p_win=params.p_win,
+        reveal_outcome=params.reveal_outcome,
     )
     rng = np.random.default_rng(seed)
 
@@ -67,10 +71,16 @@ def _collect(params: GamblingParams, seed: int, episodes: int, advance) -> Colle
     ref_min = core.expected_return(0.5)  # the uniform policy, exact
     ref_max = params.steps * max(params.sure, gamble_mean)  # the optimal policy, exact
     stats = episode_stats(GAMBLING_ID, buffers)
+    shown = (
+        "each outcome is visible in the next state and paid one step later (a final pay-out "
+        "step pays the last decision)"
+        if params.reveal_outcome
+        else "the state is the step index only"
+    )
     description = (
         f"Gambling MDP ({GAMBLING_ID}) with {params.steps} decisions: action 0 pays "
         f"{params.sure:g} for sure, action 1 pays {params.win:g} with probability {params.p_win:g} "
-        f"else {params.lose:g} (expected {gamble_mean:g}). Behaviour: uniform random actions, "
+        f"else {params.lose:g} (expected {gamble_mean:g}); {shown}. Behaviour: uniform random actions, "
         f"seed {seed}. Optimal expected return {ref_max:g} (ref_max_score), uniform policy "
         f"{ref_min:g} (ref_min_score), luckiest return {params.steps * params.win:g}. "
         f"Success = positive episode return. " + describe_stats(stats)

@@ -10,11 +10,24 @@ chooses
 With the defaults the gamble's expected reward is 0.5 * 5 + 0.5 * (-15) = -5 against a sure +1,
 so the optimal policy always takes the sure reward (expected return ``steps * sure`` = 3), while
 the highest returns in any dataset (15 = three gambles won) come only from gambling: a Decision
-Transformer conditioned on the top return gambles, a value-conditioned policy does not. The
-state is the step index only, so the outcome of a gamble never changes what comes next.
+Transformer conditioned on the top return gambles, a value-conditioned policy does not.
 
-Observation: one-hot of the step index, ``Box(0, 1, (steps + 1,), float32)`` (the last slot is the
-final, terminal observation). The episode terminates after the last decision.
+Two observation designs (``reveal_outcome``):
+
+* ``True`` (default): the outcome of each decision is *visible* in the next state and paid on the
+  next step. The observation is two one-hots side by side, the step index (``steps + 2`` slots:
+  decisions ``0..steps-1``, the pay-out step ``steps``, the terminal observation ``steps + 1``)
+  and the *pending* outcome (4 slots: none, sure, won, lost), ``Box(0, 1, (steps + 6,))``.
+  Decision k's reward is paid at step k + 1, so step 0 pays 0 and one last pay-out step (its
+  action is ignored) pays the last decision: an episode lasts ``steps + 1`` steps and still pays
+  every decision. States now differ in value by what the agent did - V(pending won) > V(pending
+  sure) > V(pending lost) at the same step - which is what steering guidance (a desired *state*,
+  paper eq. 4) needs to carry information about the action.
+* ``False``: the state is the step index only, ``Box(0, 1, (steps + 1,))`` (the last slot is the
+  terminal observation), each decision is paid at once and the episode ends after the last
+  decision. Every state's value then depends on time alone, so a desired future state says
+  nothing about the action (D2T2 reduces to behaviour cloning there; docs/methods.md).
+
 ``info["outcome"]`` at the end: ``"success"`` if the episode return is positive, else
 ``"failure"`` (the same rule as :func:`d2t2.envs.outcomes.episode_outcome`).
 """
@@ -28,6 +41,8 @@ import numpy as np
 from gymnasium import spaces
 
 SURE, GAMBLE = 0, 1
+#: The pending-outcome slots of the ``reveal_outcome`` observation.
+OUTCOMES = ("none", "sure", "won", "lost")
 
 
 class GamblingEnv(gym.Env):
@@ -42,6 +57,7 @@ class GamblingEnv(gym.Env):
         win: float = 5.0,
         lose: float = -15.0,
         p_win: float = 0.5,
+        reveal_outcome: bool = True,
         render_mode: str | None = None,
     ) -> None:
         if int(steps) < 1:
@@ -55,12 +71,20 @@ class GamblingEnv(gym.Env):
             float(lose),
             float(p_win),
         )
+        self.reveal_outcome = bool(reveal_outcome)
         self.render_mode = render_mode
-        self.observation_space = spaces.Box(0.0, 1.0, (self.steps + 1,), dtype=np.float32)
+        obs_dim = self.steps + 2 + len(OUTCOMES) if self.reveal_outcome else self.steps + 1
+        self.observation_space = spaces.Box(0.0, 1.0, (obs_dim,), dtype=np.float32)
         self.action_space = spaces.Discrete(2)
         self._t = 0
         self._return = 0.0
         self._last: str = ""
+        self._pending = "none"
+
+    @property
+    def episode_length(self) -> int:
+        """Steps per episode: the decisions, plus the pay-out step with ``reveal_outcome``."""
+        return self.steps + 1 if self.reveal_outcome else self.steps
 
     @property
     def gamble_expectation(self) -> float:
@@ -73,9 +97,14 @@ class GamblingEnv(gym.Env):
         per_step = (1.0 - p_gamble) * self.sure + p_gamble * self.gamble_expectation
         return self.steps * per_step
 
+    def outcome_reward(self, outcome: str) -> float:
+        return {"none": 0.0, "sure": self.sure, "won": self.win, "lost": self.lose}[outcome]
+
     def _obs(self) -> np.ndarray:
-        obs = np.zeros(self.steps + 1, dtype=np.float32)
+        obs = np.zeros(self.observation_space.shape, dtype=np.float32)
         obs[self._t] = 1.0
+        if self.reveal_outcome:
+            obs[self.steps + 2 + OUTCOMES.index(self._pending)] = 1.0
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -83,23 +112,30 @@ class GamblingEnv(gym.Env):
         self._t = 0
         self._return = 0.0
         self._last = ""
+        self._pending = "none"
         return self._obs(), {}
 
     def step(self, action):
-        if self._t >= self.steps:
+        if self._t >= self.episode_length:
             raise RuntimeError("step() called after the episode ended; call reset()")
         action = int(action)
-        if action == GAMBLE:
-            won = bool(self.np_random.random() < self.p_win)
-            reward = self.win if won else self.lose
-            self._last = "gamble won" if won else "gamble lost"
-        else:
-            reward = self.sure
+        decision = self._t < self.steps  # False on the pay-out step, whose action is ignored
+        outcome = "none"
+        if decision and action == GAMBLE:
+            outcome = "won" if self.np_random.random() < self.p_win else "lost"
+            self._last = f"gamble {outcome}"
+        elif decision:
+            outcome = "sure"
             self._last = "sure"
+        if self.reveal_outcome:
+            reward = self.outcome_reward(self._pending)  # the previous decision, paid now
+            self._pending = outcome
+        else:
+            reward = self.outcome_reward(outcome)
         self._t += 1
         self._return += reward
-        terminated = self._t >= self.steps
-        info: dict[str, Any] = {"gambled": action == GAMBLE}
+        terminated = self._t >= self.episode_length
+        info: dict[str, Any] = {"gambled": decision and action == GAMBLE}
         if terminated:
             info["outcome"] = "success" if self._return > 0 else "failure"
         return self._obs(), float(reward), terminated, False, info
@@ -107,9 +143,10 @@ class GamblingEnv(gym.Env):
     def render(self):
         if self.render_mode == "ansi":
             return (
-                f"step {self._t}/{self.steps}, last: {self._last or '-'}, return {self._return:g}\n"
+                f"step {self._t}/{self.episode_length}, last: {self._last or '-'}, "
+                f"return {self._return:g}\n"
             )
         return None
 
 
-__all__ = ["GAMBLE", "SURE", "GamblingEnv"]
+__all__ = ["GAMBLE", "OUTCOMES", "SURE", "GamblingEnv"]
