@@ -106,5 +106,9 @@ def run_fit_cli(argv: Sequence[str]) -> int:
     return 0
 
 
-def main() -> None:  # pragma: no cover - python -m d2t2.fit
+def main() -> None:  # pragma: no cover - `python -m d2t2.fit` (torchrun launches this)
     sys.exit(run_fit_cli(sys.argv[1:]))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
