@@ -107,7 +107,9 @@ def run_fit_cli(argv: Sequence[str]) -> int:
 
 
 def main() -> None:  # pragma: no cover - `python -m d2t2.fit` (torchrun launches this)
-    sys.exit(run_fit_cli(sys.argv[1:]))
+    from d2t2.cli import main as cli_main
+
+    sys.exit(cli_main(["fit", *sys.argv[1:]]))  # expected errors as one line, exit code 2
 
 
 if __name__ == "__main__":  # pragma: no cover
