@@ -184,9 +184,13 @@ def test_smoke_sweep_interrupted_then_resumed(ray_cluster, tmp_path):
         text=True,
         env=os.environ.copy(),
     )
+    # Ray's result.json files may only be flushed at the end of a fast sweep, so the trigger is
+    # the trials' own evaluation results: with one trial at a time, a second evaluated trial
+    # means the first has finished, and two trials are still to come.
+    evaluations = Path(os.environ["D2T2_HOME"]) / "evaluations"
     try:
-        while not _finished_trials(experiment_dir) and driver.poll() is None:
-            time.sleep(0.5)
+        while len(list(evaluations.glob("*/*/*/metrics.json"))) < 2 and driver.poll() is None:
+            time.sleep(0.2)
         driver.send_signal(signal.SIGINT)
         output, _ = driver.communicate(timeout=120)
     finally:
