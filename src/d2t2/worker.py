@@ -189,8 +189,10 @@ def _claim_and_evaluate(
     run_id = tracking.start_evaluation_run(
         ref, settings.hash, dataclasses.asdict(settings), {"d2t2.worker": me}
     )
-    claim = {keys.status: "running", keys.run_id: run_id, keys.worker: me}
-    tracking.set_version_tags(ref, {**claim, keys.claimed: f"{time.time():.0f}"})
+    # Tags are written one by one, in this order: the status goes last, so a reader that sees
+    # "running" also sees who claimed it and when.
+    claim = {keys.run_id: run_id, keys.worker: me, keys.claimed: f"{time.time():.0f}"}
+    tracking.set_version_tags(ref, {**claim, keys.status: "running"})
     if tracking.version_tags(ref).get(keys.run_id) != run_id:  # another worker claimed it too
         tracking.delete_run(run_id)
         echo(f"{ref}: claimed by another worker at the same time; leaving it")
@@ -213,7 +215,7 @@ def _claim_and_evaluate(
             reason = f"{type(err).__name__}: {reason}"
             echo(traceback.format_exc())
         tracking.end_run(run_id, "FAILED", reason)
-        tracking.set_version_tags(ref, {keys.status: "failed", keys.error: reason[:5000]})
+        tracking.set_version_tags(ref, {keys.error: reason[:5000], keys.status: "failed"})
         echo(f"{ref}: failed: {reason}")
         return Outcome(ref, "failed", run_id, error=reason)
     tracking.set_version_tags(ref, _done_tags(keys, run_id, metrics, settings))
@@ -250,12 +252,12 @@ def _done_tags(
     keys: _Keys, run_id: str, metrics: dict[str, float], settings: EvaluationSettings
 ) -> dict[str, str]:
     tags = {
-        keys.status: "done",
         keys.run_id: run_id,
         keys.error: "",
         keys.config: json.dumps(dataclasses.asdict(settings), sort_keys=True),
     }
     tags.update({keys.prefix + k: f"{metrics[k]:.6g}" for k in HEADLINE if k in metrics})
+    tags[keys.status] = "done"  # last: "done" implies the results are already on the version
     return tags
 
 
