@@ -54,6 +54,15 @@ def test_rerun_reuses_stages_and_a_policy_change_retrains_only_the_policy(tmp_pa
     # (the guidance stage's key does not see gamma: its labels do; see test below)
 
 
+@pytest.mark.parametrize("setting", ["data.batch_size=4", "data.batches_per_epoch=3"])
+def test_a_new_batch_setting_retrains_the_stages(tmp_path, setting):
+    """What the batches are made of changes what a stage learns: not a cache hit."""
+    first = run_pipeline("gambling-bc", smoke=True, home=tmp_path, progress=False)
+    changed = run_pipeline("gambling-bc", [setting], smoke=True, home=tmp_path, progress=False)
+    assert not changed.stages["policy"].cached
+    assert changed.stages["policy"].key != first.stages["policy"].key
+
+
 def test_guidance_stage_cache_follows_the_steering_targets(tmp_path):
     """Eq. 4's gamma decides which future state is the target: the value stage is shared, and
     the guidance stage is retrained exactly when its targets change."""

@@ -46,6 +46,8 @@ from d2t2.errors import ConfigError
 SMOKE_DATA = {"data.episodes": 40, "data.batches_per_epoch": 4, "data.batch_size": 8}
 SMOKE_STEPS = 4
 LABEL_BATCH = 1024
+#: The data settings that shape a stage's batches (the window length is a stage param).
+LOADER_KEYS = ("batch_size", "val_fraction", "sampling", "batches_per_epoch")
 
 
 def d2t2_home() -> Path:
@@ -144,6 +146,8 @@ def run_pipeline(
     digest = dataset_digest(store)
     dm = _datamodule(store, plain)
 
+    # What the batches are made of changes what a stage learns: it belongs in the stage key.
+    loader = {k: plain["data"][k] for k in LOADER_KEYS}
     results: dict[str, StageResult] = {}
     for stage_name in METHODS[cfg.method]:
         stage_plain = plain["stages"][stage_name]
@@ -155,7 +159,9 @@ def run_pipeline(
         # The key sees the label columns the stage trains on (not just the upstream keys): a
         # new eq. 4 gamma changes ``guidance_target`` without touching the value stage.
         inputs = labels_digest(dm.trajectories)
-        key = config_hash(stage_name, params, stage_plain["trainer"], digest, cfg.seed, inputs)
+        key = config_hash(
+            stage_name, params, stage_plain["trainer"], loader, digest, cfg.seed, inputs
+        )
         directory = home / "stages" / stage_name / key
         # Concurrent sweep trials sharing a stage: one trains it, the others wait and load it.
         with file_lock(directory):
