@@ -22,7 +22,7 @@ from d2t2.envs.frozenlake import (
     resolve_desc,
     transition_model,
 )
-from d2t2.envs.gambling import GAMBLE, OUTCOMES, SURE, GamblingEnv
+from d2t2.envs.gambling import CHOICES, GAMBLE, OUTCOMES, SURE, GamblingEnv
 from d2t2.envs.outcomes import episode_outcome, outcome_rates
 from d2t2.envs.tailgate import TailgateEnv
 
@@ -210,7 +210,7 @@ def test_tailgate_seeding_and_render():
 
 
 def test_gambling_expectations_and_outcomes():
-    env = GamblingEnv(reveal_outcome=False)  # the step-index-only variant
+    env = GamblingEnv(state="step")  # the step-index-only variant
     assert env.gamble_expectation == pytest.approx(-5.0)
     assert env.expected_return(0.0) == pytest.approx(3.0)
     assert env.expected_return(0.5) == pytest.approx(-6.0)
@@ -224,12 +224,12 @@ def test_gambling_expectations_and_outcomes():
         _, rewards, _, _ = run_episode(env, lambda o: GAMBLE)
         seen.update(rewards.tolist())
     assert seen == {5.0, -15.0}
-    made = gym.make(GAMBLING_ID, steps=2, reveal_outcome=False)
+    made = gym.make(GAMBLING_ID, steps=2, state="step")
     assert made.observation_space.shape == (3,)
 
 
 def test_gambling_reveals_outcomes_and_pays_them_a_step_later():
-    env = GamblingEnv()  # reveal_outcome=True is the default
+    env = GamblingEnv(state="outcome")
     assert env.observation_space.shape == (3 + 2 + len(OUTCOMES),)
     obs, rewards, terminated, infos = run_episode(env, lambda o: SURE, seed=0)
     # step 0 pays nothing, each decision is paid on the next step, the pay-out step pays the last
@@ -252,7 +252,28 @@ def test_gambling_reveals_outcomes_and_pays_them_a_step_later():
         assert not infos[3]["gambled"]  # the pay-out step's action is ignored
     assert seen == {"won", "lost"}
     assert env.expected_return(0.0) == pytest.approx(3.0)
+    check_env(GamblingEnv(steps=2, state="outcome"), skip_render_check=True)
+
+
+def test_gambling_shows_the_choice_and_hides_its_result():
+    env = GamblingEnv()  # state="choice" is the default
+    assert env.observation_space.shape == (3 + 2 + len(CHOICES),)
+    env.reset(seed=0)
+    seen = set()
+    for _ in range(100):
+        obs, rewards, terminated, infos = run_episode(env, lambda o: GAMBLE)
+        assert terminated and len(obs) == env.episode_length + 1 == 5
+        pending = [CHOICES[int(row[5:].argmax())] for row in obs]
+        assert pending == ["none", "gamble", "gamble", "gamble", "none"]
+        assert rewards[0] == 0.0 and set(rewards[1:].tolist()) <= {5.0, -15.0}
+        seen.update(rewards[1:].tolist())
+    assert seen == {5.0, -15.0}  # the result is paid, just never shown
+    obs, rewards, _, _ = run_episode(env, lambda o: SURE, seed=0)
+    assert [CHOICES[int(row[5:].argmax())] for row in obs[1:4]] == ["sure"] * 3
+    assert rewards.tolist() == [0.0, 1.0, 1.0, 1.0]
     check_env(GamblingEnv(steps=2), skip_render_check=True)
+    with pytest.raises(ValueError, match="state must be one of"):
+        GamblingEnv(state="hidden")
 
 
 # --- outcomes -------------------------------------------------------------------------------

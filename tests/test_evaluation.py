@@ -475,7 +475,7 @@ def test_cli_evaluate_json_and_bad_inputs(frozenlake_d2t2n, tmp_path, capsys):
 
 def test_iql_bundle_acts_with_its_actor(tmp_path):
     # the step-only gambling variant: 3 decisions, observations one-hot over 4 steps
-    kwargs = {"reveal_outcome": False}
+    kwargs = {"state": "step"}
     value = ValueStage(4, 2, True, hidden_dim=8, n_hidden=1)
     path = save_bundle(tmp_path / "iql", {"value": value}, _manifest("iql", GAMBLING_ID, kwargs, 4))
     r = evaluate_bundle(path, episodes=3, num_envs=2, progress=False)

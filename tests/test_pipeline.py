@@ -164,3 +164,12 @@ def test_fit_refuses_a_model_outside_the_registry(tmp_path, capsys):
     assert main(["fit", "--config", str(config)]) == 2
     err = capsys.readouterr().err
     assert "os.system" in err and "not a d2t2 stage" in err
+
+
+def test_an_env_other_than_the_datas_is_refused_before_training(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("gymnasium_robotics")
+    monkeypatch.setenv("D2T2_HOME", str(tmp_path))
+    code = main(["run", "pointmaze-bc", "--smoke", "data.recipe_params.maze=medium"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "set env.id=PointMaze_Medium-v3" in err and "\n" not in err
+    assert not (tmp_path / "stages").exists()

@@ -101,10 +101,10 @@ def test_gambling_recipe_holds_both_gamble_outcomes():
     assert set(np.unique(rewards)) == {-15.0, 0.0, 1.0, 5.0}  # step 0 pays nothing
     assert all(len(ep.rewards) == 4 for ep in episodes)  # 3 decisions + the pay-out step
     env = dataset.recover_environment().unwrapped
-    assert env.steps == 3 and env.reveal_outcome
+    assert env.steps == 3 and env.state == "choice"
     # the step-index-only variant keeps its own id and layout
-    hidden = make("gambling", episodes=5, reveal_outcome="false")
-    assert hidden == "d2t2/gambling-reveal_outcome0-v0"
+    hidden = make("gambling", episodes=5, state="step")
+    assert hidden == "d2t2/gambling-statestep-v0"
     ep = episodes_of(check_minari_dataset(hidden, 5)[0])[0]
     assert ep.observations.shape == (4, 4) and set(np.unique(ep.rewards)) <= {-15.0, 1.0, 5.0}
 
@@ -157,7 +157,7 @@ def test_default_ids_are_valid_minari_ids():
         ("pointmaze", (("maze", "umaze"),)): "d2t2/pointmaze-umaze-v0",
         ("gambling", ()): "d2t2/gambling-v0",
         ("gambling", (("lose", "-20"),)): "d2t2/gambling-losem20-v0",
-        ("gambling", (("reveal_outcome", "false"),)): "d2t2/gambling-reveal_outcome0-v0",
+        ("gambling", (("state", "step"),)): "d2t2/gambling-statestep-v0",
     }
     for (name, overrides), expected in cases.items():
         recipe = RECIPES[name]

@@ -1,10 +1,11 @@
 """The paper's thesis on the smallest stochastic task (issue 4): on ``gambling``, DT conditioned on
 the top dataset return takes the gamble, while value-guided methods take the sure reward.
 
-The gambling MDP (:mod:`d2t2.envs.gambling`, outcomes visible in the state): three decisions,
-each a sure +1 or a 50/50 gamble of +5 / -15; the optimum is 3 (always sure), the top dataset
-return 15 comes only from winning three gambles. Budgets are tiny but the evidence behind them is
-in docs/methods.md ("The thesis test"): every assertion held on seeds 0, 1 and 2.
+The gambling MDP (:mod:`d2t2.envs.gambling`, each choice visible in the next state, its result
+paid but not shown): three decisions, each a sure +1 or a 50/50 gamble of +5 / -15; the optimum is
+3 (always sure), the top dataset return 15 comes only from winning three gambles. Budgets are
+tiny but the evidence behind them is in docs/methods.md ("The thesis test"): every assertion
+held on seeds 0, 1 and 2.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from d2t2.envs.gambling import OUTCOMES
+from d2t2.envs.gambling import CHOICES, SURE
 from d2t2.evaluation import evaluate_bundle
 from d2t2.pipeline import run_pipeline
 
@@ -33,16 +34,15 @@ BUDGET = {
 
 
 def gamble_frequency(traces) -> float:
-    """The share of decisions at which the policy gambled, read off the revealed outcomes (the
-    pending-outcome slots of the next observation: won / lost after a gamble)."""
+    """The share of decisions at which the policy gambled, read off the pending-choice slots of
+    the next observations."""
     pending = np.stack([np.asarray(t["observations"])[1 : STEPS + 1, STEPS + 2 :] for t in traces])
-    names = np.array(OUTCOMES)[pending.argmax(-1)]
-    return float(np.isin(names, ("won", "lost")).mean())
+    return float((np.array(CHOICES)[pending.argmax(-1)] == "gamble").mean())
 
 
 def first_decision_gambled(traces) -> float:
-    names = [OUTCOMES[int(np.asarray(t["observations"])[1, STEPS + 2 :].argmax())] for t in traces]
-    return float(np.mean([n in ("won", "lost") for n in names]))
+    names = [CHOICES[int(np.asarray(t["observations"])[1, STEPS + 2 :].argmax())] for t in traces]
+    return float(np.mean([n == "gamble" for n in names]))
 
 
 @pytest.fixture(scope="module")
@@ -75,3 +75,50 @@ def test_value_guided_methods_take_the_sure_action(outcomes, method):
     got, dt = outcomes[method], outcomes["dt"]
     assert got["first"] < 0.5 and got["all"] < 0.5, got
     assert abs(OPTIMUM - got["return"]) < abs(OPTIMUM - dt["return"]), (got, dt)
+
+
+@pytest.mark.parametrize("state", ["choice", "outcome"])
+def test_steering_targets_under_the_exact_value(state):
+    """Eq. 4 with the exact optimal V on uniform-behaviour episodes: what G_t says about a_t.
+
+    With ``state="choice"`` the target identifies the action: G_t is the very next state,
+    (t+1, pending sure), exactly when a_t is sure, and a later state otherwise; the luck stays
+    in the rewards. With ``state="outcome"`` a won gamble is the best state in sight, so G_t
+    also points at lucky gambles: the labels carry the luck that misleads return conditioning
+    (docs/methods.md, "The thesis on gambling")."""
+    from d2t2.data.relabel import steering_indices
+    from d2t2.envs.gambling import GamblingEnv
+
+    env = GamblingEnv(state=state)
+    slots = env.pending_slots
+    rng = np.random.default_rng(0)
+    gamma = 0.85
+    lucky_targets = 0
+    for episode in range(200):
+        obs, _ = env.reset(seed=episode)
+        observations, actions = [obs], []
+        done = False
+        while not done:
+            actions.append(int(rng.integers(2)))
+            obs, _, done, _, _ = env.step(actions[-1])
+            observations.append(obs)
+
+        def exact_value(o):  # the pending payout (its expectation) plus sure rewards to come
+            t, pending = int(o[: STEPS + 2].argmax()), slots[int(o[STEPS + 2 :].argmax())]
+            if t == STEPS + 1:
+                return 0.0  # the terminal observation (eq. 4 scores it 0)
+            payout = env.gamble_expectation if pending == "gamble" else env.outcome_reward(pending)
+            return payout + (STEPS - t) * env.sure
+
+        values = np.array([exact_value(o) for o in observations])
+        targets = steering_indices(values, gamma)
+        for t in range(STEPS):
+            target = observations[targets[t]]
+            pending = slots[int(target[STEPS + 2 :].argmax())]
+            next_is_sure = targets[t] == t + 1 and pending == "sure"
+            if state == "choice":
+                assert next_is_sure == (actions[t] == SURE), (episode, t, actions)
+            else:
+                lucky_targets += pending == "won"
+    if state == "outcome":
+        assert lucky_targets > 0

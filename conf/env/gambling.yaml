@@ -2,4 +2,4 @@
 id: d2t2/Gambling-v0
 kwargs:
   steps: 3
-  reveal_outcome: true
+  state: choice

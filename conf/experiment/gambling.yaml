@@ -1,14 +1,14 @@
 # Task base: the gambling MDP, where the luckiest return (the gamble's +5) has the worst
 # expectation (-5 against a sure +1). DT conditioned on the top return gambles; a value does not
 # (tests/test_thesis.py; D2T2's result and why: docs/methods.md).
-description: Gambling MDP, 3 decisions, outcomes visible, uniform behaviour
+description: Gambling MDP, 3 decisions, choices visible, uniform behaviour
 method: d2t2
 gamma: 0.85
 env:
   config: gambling
   kwargs:
     steps: ${data.recipe_params.steps}
-    reveal_outcome: ${data.recipe_params.reveal_outcome}
+    state: ${data.recipe_params.state}
 data: gambling
 stages:
   value:

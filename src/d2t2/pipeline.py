@@ -143,6 +143,7 @@ def run_pipeline(
     from d2t2.data.sources import load_trajectories
 
     store = load_trajectories(dataset_id)
+    check_env_matches_data(plain["env"], store)
     digest = dataset_digest(store)
     dm = _datamodule(store, plain)
 
@@ -238,6 +239,16 @@ def ensure_dataset(data: dict[str, Any]) -> str:
             force=True,
         )
     return dataset_id
+
+
+def check_env_matches_data(env: dict[str, Any], store: Trajectories) -> None:
+    """A policy evaluated on another env than its data's is almost always a config slip (e.g.
+    ``data.recipe_params.maze=medium`` without ``env.id``): refuse it before any training."""
+    if store.env_id and env.get("id") and env["id"] != store.env_id:
+        raise ConfigError(
+            f"env.id {env['id']!r} is not the dataset's env {store.env_id!r} ({store.source}); "
+            f"set env.id={store.env_id}"
+        )
 
 
 @contextlib.contextmanager

@@ -2,14 +2,15 @@
 
 Uniform behaviour makes every action sequence and every gamble outcome appear, so the dataset
 holds both the luckiest returns (all gambles won) and the losses that make gambling bad in
-expectation: return-conditioning is misled, a learned value function is not. With
-``reveal_outcome`` (the default) each outcome is visible in the next state and paid a step later
-(see :mod:`d2t2.envs.gambling`).
+expectation: return-conditioning is misled, a learned value function is not. ``state`` picks
+what the next state shows of a decision (its choice, its outcome, or nothing; see
+:mod:`d2t2.envs.gambling`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -32,7 +33,7 @@ class GamblingParams:
     win: float = 5.0
     lose: float = -15.0
     p_win: float = 0.5
-    reveal_outcome: bool = True
+    state: Literal["choice", "outcome", "step"] = "choice"
 
     def problems(self) -> dict[str, str]:
         out = {}
@@ -53,7 +54,7 @@ def _collect(params: GamblingParams, seed: int, episodes: int, advance) -> Colle
         win=params.win,
         lose=params.lose,
         p_win=params.p_win,
-        reveal_outcome=params.reveal_outcome,
+        state=params.state,
     )
     rng = np.random.default_rng(seed)
 
@@ -71,12 +72,13 @@ def _collect(params: GamblingParams, seed: int, episodes: int, advance) -> Colle
     ref_min = core.expected_return(0.5)  # the uniform policy, exact
     ref_max = params.steps * max(params.sure, gamble_mean)  # the optimal policy, exact
     stats = episode_stats(GAMBLING_ID, buffers)
-    shown = (
-        "each outcome is visible in the next state and paid one step later (a final pay-out "
-        "step pays the last decision)"
-        if params.reveal_outcome
-        else "the state is the step index only"
-    )
+    shown = {
+        "choice": "each choice is visible in the next state, its result is paid one step later "
+        "and never shown (a final pay-out step pays the last decision)",
+        "outcome": "each outcome is visible in the next state and paid one step later (a final "
+        "pay-out step pays the last decision)",
+        "step": "the state is the step index only",
+    }[params.state]
     description = (
         f"Gambling MDP ({GAMBLING_ID}) with {params.steps} decisions: action 0 pays "
         f"{params.sure:g} for sure, action 1 pays {params.win:g} with probability {params.p_win:g} "

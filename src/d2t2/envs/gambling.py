@@ -12,21 +12,24 @@ so the optimal policy always takes the sure reward (expected return ``steps * su
 the highest returns in any dataset (15 = three gambles won) come only from gambling: a Decision
 Transformer conditioned on the top return gambles, a value-conditioned policy does not.
 
-Two observation designs (``reveal_outcome``):
+Three observation designs (``state``):
 
-* ``True`` (default): the outcome of each decision is *visible* in the next state and paid on the
-  next step. The observation is two one-hots side by side, the step index (``steps + 2`` slots:
-  decisions ``0..steps-1``, the pay-out step ``steps``, the terminal observation ``steps + 1``)
-  and the *pending* outcome (4 slots: none, sure, won, lost), ``Box(0, 1, (steps + 6,))``.
-  Decision k's reward is paid at step k + 1, so step 0 pays 0 and one last pay-out step (its
-  action is ignored) pays the last decision: an episode lasts ``steps + 1`` steps and still pays
-  every decision. States now differ in value by what the agent did - V(pending won) > V(pending
-  sure) > V(pending lost) at the same step - which is what steering guidance (a desired *state*,
-  paper eq. 4) needs to carry information about the action.
-* ``False``: the state is the step index only, ``Box(0, 1, (steps + 1,))`` (the last slot is the
-  terminal observation), each decision is paid at once and the episode ends after the last
-  decision. Every state's value then depends on time alone, so a desired future state says
-  nothing about the action (D2T2 reduces to behaviour cloning there; docs/methods.md).
+* ``"choice"`` (default): the *choice* of each decision is visible in the next state and its
+  result is paid on the next step, but never shown. The observation is two one-hots side by
+  side, the step index (``steps + 2`` slots: decisions ``0..steps-1``, the pay-out step
+  ``steps``, the terminal observation ``steps + 1``) and the pending choice (3 slots: none,
+  sure, gamble), ``Box(0, 1, (steps + 5,))``. Decision k's reward is paid at step k + 1, so
+  step 0 pays 0 and one last pay-out step (its action is ignored) pays the last decision: an
+  episode lasts ``steps + 1`` steps and still pays every decision. A state's value then says
+  what the agent chose - V(pending sure) > V(pending gamble) at the same step - and not how
+  lucky it was: the luck is in the rewards only, the classic stochastic-reward setting.
+* ``"outcome"``: the same, but the pending slot shows the *result* (4 slots: none, sure, won,
+  lost), ``Box(0, 1, (steps + 6,))``: V(pending won) > V(pending sure) > V(pending lost), so
+  the luck is visible in the states as well (eq. 4 then picks lucky states; docs/methods.md).
+* ``"step"``: the step index only, ``Box(0, 1, (steps + 1,))`` (the last slot is the terminal
+  observation), each decision is paid at once and the episode ends after the last decision.
+  Every state's value then depends on time alone, so a desired future state says nothing about
+  the action (D2T2 reduces to behaviour cloning there; docs/methods.md).
 
 ``info["outcome"]`` at the end: ``"success"`` if the episode return is positive, else
 ``"failure"`` (the same rule as :func:`d2t2.envs.outcomes.episode_outcome`).
@@ -41,8 +44,10 @@ import numpy as np
 from gymnasium import spaces
 
 SURE, GAMBLE = 0, 1
-#: The pending-outcome slots of the ``reveal_outcome`` observation.
+#: The pending slots of the ``"outcome"`` and ``"choice"`` observations.
 OUTCOMES = ("none", "sure", "won", "lost")
+CHOICES = ("none", "sure", "gamble")
+STATES = ("choice", "outcome", "step")
 
 
 class GamblingEnv(gym.Env):
@@ -57,7 +62,7 @@ class GamblingEnv(gym.Env):
         win: float = 5.0,
         lose: float = -15.0,
         p_win: float = 0.5,
-        reveal_outcome: bool = True,
+        state: str = "choice",
         render_mode: str | None = None,
     ) -> None:
         if int(steps) < 1:
@@ -71,9 +76,12 @@ class GamblingEnv(gym.Env):
             float(lose),
             float(p_win),
         )
-        self.reveal_outcome = bool(reveal_outcome)
+        if state not in STATES:
+            raise ValueError(f"state must be one of {STATES}, got {state!r}")
+        self.state = state
         self.render_mode = render_mode
-        obs_dim = self.steps + 2 + len(OUTCOMES) if self.reveal_outcome else self.steps + 1
+        self.pending_slots = {"choice": CHOICES, "outcome": OUTCOMES, "step": ()}[state]
+        obs_dim = self.steps + 1 + (1 + len(self.pending_slots) if self.pending_slots else 0)
         self.observation_space = spaces.Box(0.0, 1.0, (obs_dim,), dtype=np.float32)
         self.action_space = spaces.Discrete(2)
         self._t = 0
@@ -83,8 +91,8 @@ class GamblingEnv(gym.Env):
 
     @property
     def episode_length(self) -> int:
-        """Steps per episode: the decisions, plus the pay-out step with ``reveal_outcome``."""
-        return self.steps + 1 if self.reveal_outcome else self.steps
+        """Steps per episode: the decisions, plus the pay-out step unless ``state="step"``."""
+        return self.steps if self.state == "step" else self.steps + 1
 
     @property
     def gamble_expectation(self) -> float:
@@ -103,8 +111,11 @@ class GamblingEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         obs = np.zeros(self.observation_space.shape, dtype=np.float32)
         obs[self._t] = 1.0
-        if self.reveal_outcome:
-            obs[self.steps + 2 + OUTCOMES.index(self._pending)] = 1.0
+        if self.pending_slots:
+            shown = self._pending
+            if self.state == "choice" and shown in ("won", "lost"):
+                shown = "gamble"
+            obs[self.steps + 2 + self.pending_slots.index(shown)] = 1.0
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -127,7 +138,7 @@ class GamblingEnv(gym.Env):
         elif decision:
             outcome = "sure"
             self._last = "sure"
-        if self.reveal_outcome:
+        if self.state != "step":
             reward = self.outcome_reward(self._pending)  # the previous decision, paid now
             self._pending = outcome
         else:
