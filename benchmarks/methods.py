@@ -1,0 +1,413 @@
+"""Every method side by side on the same data and seeds (issue 9; docs/results.md).
+
+    python benchmarks/methods.py run TASK [--conditions ...] [--seeds 0,1,2,3,4] [--workers 2]
+    python benchmarks/methods.py report TASK
+
+``run`` trains and evaluates, for every condition of TASK (FrozenLake's p, Tailgate's d_mark,
+PointMaze's maze) and every seed, each method on *one* dataset made with that seed: BC, DT
+(evaluated twice: DT(m) at the dataset's top return, DT(t) at the best of a grid of targets on
+the evaluation env itself), VDT, IQL, D2T2-n and D2T2 as configured (the policy trained on g_zeta's
+predictions, Algorithm 2), and D2T2-n(h) / D2T2(h), the same pipelines with the policy trained
+on the hindsight steering targets G_t (eq. 4) / their VAE encoding instead (docs/methods.md). Stages
+shared by methods (the value stage of VDT / IQL / D2T2, g_zeta of both D2T2s) are trained once
+per (condition, seed) through the pipeline's stage cache. Each (condition, seed) is one process
+(``--workers`` at a time, one torch thread each) and writes
+``benchmarks/results/methods/TASK/<condition>-s<seed>.json`` as it finishes: an interrupted run
+continues where it stopped.
+
+``report`` reads those files and writes the table (mean +- s.e. over seeds of each seed's mean,
+next to the data's own quality and, on FrozenLake, the exact optimum), a plot
+``docs/results_TASK.png`` and ``benchmarks/results/methods_TASK.json``.
+
+Budgets are the ``bench`` profile below, a fraction of the experiments' defaults so that the
+whole matrix fits a 2-core machine in about an hour per task; docs/results.md says so next to
+every number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+TRAINED_ON = "stages.policy.params.conditioning_column"
+#: method label -> (experiment method, extra overrides, evaluation)
+METHODS = {
+    "BC": ("bc", {}, "plain"),
+    "DT(m)": ("dt", {}, "plain"),
+    "DT(t)": ("dt", {}, "grid"),
+    "VDT": ("vdt", {}, "plain"),
+    "IQL": ("iql", {}, "plain"),
+    # the training column is pinned, not left to the configs' default, so that every row of a
+    # run means the same thing whatever the default is
+    "D2T2-n": ("d2t2-n", {TRAINED_ON: "guidance"}, "plain"),
+    "D2T2": ("d2t2", {TRAINED_ON: "latent"}, "plain"),
+    "D2T2-n(h)": ("d2t2-n", {TRAINED_ON: "guidance_target"}, "plain"),
+    "D2T2(h)": ("d2t2", {TRAINED_ON: "latent_target"}, "plain"),
+}
+#: DT(t)'s grid, as fractions of the dataset's top return (the best is reported).
+RTG_FRACTIONS = (0.25, 0.5, 0.75, 1.0, 1.25)
+
+SMALL_TRANSFORMER = {"n_embd": 32, "n_layer": 2, "n_head": 2, "lr": 0.001, "warmup_steps": 50}
+BENCH = {
+    "data.batch_size": 128,
+    "stages.value.trainer.max_steps": 2000,
+    "stages.guidance.trainer.max_steps": 500,
+    "stages.latent.trainer.max_steps": 300,
+    "stages.policy.trainer.max_steps": 500,
+    **{f"stages.policy.params.{k}": v for k, v in SMALL_TRANSFORMER.items()},
+    **{f"stages.guidance.params.{k}": v for k, v in SMALL_TRANSFORMER.items()},
+}
+
+TASKS = {
+    "frozenlake": {
+        "experiment": "frozenlake",
+        "key": "data.recipe_params.p",
+        "title": "p (intended-move probability)",
+        "conditions": ["0.33", "0.5", "0.6", "0.7", "0.8", "1.0"],
+        "extra": lambda c: {},
+        "episodes": 100,
+        "num_envs": 10,
+        "metrics": ("return_mean", "success_rate", "pct_optimal"),
+    },
+    # the same task from a *weak* behaviour: Q-learning stopped after 20 sweeps, so that the
+    # greedy behaviour (BC's ceiling) is far from the optimum (docs/results.md)
+    "frozenlake-weak": {
+        "experiment": "frozenlake",
+        "key": "data.recipe_params.p",
+        "title": "p (intended-move probability), Q-learning 20 sweeps",
+        "conditions": ["0.6", "0.8"],
+        "extra": lambda c: {"data.recipe_params.q_sweeps": 20},
+        "episodes": 100,
+        "num_envs": 10,
+        "metrics": ("return_mean", "success_rate", "pct_optimal"),
+    },
+    "tailgate": {
+        "experiment": "tailgate",
+        "key": "data.recipe_params.d_mark",
+        "title": "d_mark (m)",
+        "conditions": ["30", "40", "50"],
+        "extra": lambda c: {},
+        "episodes": 100,
+        "num_envs": 10,
+        "metrics": ("return_mean", "crash_rate"),
+    },
+    "pointmaze": {
+        "experiment": "pointmaze",
+        "key": "data.recipe_params.maze",
+        "title": "maze",
+        "conditions": ["umaze", "medium", "large"],
+        # the env is not derived from the data's maze: name it (docs/results.md)
+        "extra": lambda c: {
+            "env.id": f"PointMaze_{ {'umaze': 'UMaze', 'medium': 'Medium', 'large': 'Large'}[c] }-v3"
+        },
+        "episodes": 50,
+        "num_envs": 25,
+        "metrics": ("return_mean", "normalized_score_mean", "success_rate"),
+    },
+}
+
+
+def combo_path(task: str, condition: str, seed: int) -> Path:
+    return RESULTS / "methods" / task / f"{condition}-s{seed}.json"
+
+
+def recipe_facts(dataset_id: str) -> dict:
+    """What the recipe wrote about its dataset (e.g. FrozenLake's exact greedy-behaviour and
+    optimal success probabilities), without its episode statistics."""
+    import minari
+
+    meta = minari.load_dataset(dataset_id).storage.metadata
+    facts = json.loads(meta.get("d2t2_recipe") or "{}")
+    facts.pop("stats", None)
+    return facts
+
+
+def backfill_recipe(row: dict, home: Path) -> dict:
+    """``recipe`` for result files written before it was recorded: the dataset of the same
+    recipe parameters and seed under ``home``."""
+    if "recipe" in row:
+        return row["recipe"]
+    wanted = {
+        k.removeprefix("data.recipe_params."): str(v)
+        for k, v in row["budget"].items()
+        if k.startswith("data.recipe_params.")
+    }
+    for path in (home / "minari" / "d2t2").glob("*/data/metadata.json"):
+        facts = json.loads(json.loads(path.read_text()).get("d2t2_recipe") or "{}")
+        params = {k: str(v) for k, v in facts.get("params", {}).items()}
+        same = all(
+            params.get(k) in (v, str(float(v)) if v.replace(".", "").isdigit() else v)
+            for k, v in wanted.items()
+        )
+        if same and facts.get("seed") == row["seed"] and facts.get("episodes"):
+            facts.pop("stats", None)
+            return facts
+    return {}
+
+
+def run_combo(task: str, condition: str, seed: int, methods: list[str], home: str) -> dict:
+    """All methods on the dataset of (condition, seed); one JSON file."""
+    os.environ["D2T2_HOME"] = home
+    os.environ.setdefault("MINARI_DATASETS_PATH", str(Path(home) / "minari"))
+    os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{Path(home) / 'mlflow.db'}")
+    import torch
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    from d2t2.data.info import summarize
+    from d2t2.data.sources import load_trajectories
+    from d2t2.evaluation import evaluate_bundle
+    from d2t2.pipeline import run_pipeline
+
+    spec = TASKS[task]
+    base = {
+        **BENCH,
+        spec["key"]: condition,
+        **spec["extra"](condition),
+        "seed": seed,
+        "data.seed": seed,
+    }
+    out: dict = {"task": task, "condition": condition, "seed": seed, "budget": base}
+    out["methods"] = {}
+    data_summary = None
+    for label in methods:
+        method, extra, evaluation = METHODS[label]
+        started = time.perf_counter()
+        result = run_pipeline(
+            f"{spec['experiment']}-{method}",
+            {**base, **extra},
+            progress=False,
+            evaluate=False,
+            register=False,
+        )
+        trained = time.perf_counter() - started
+        if data_summary is None:
+            data_summary = summarize(load_trajectories(result.dataset_id))
+            out["dataset_id"] = result.dataset_id
+            out["recipe"] = recipe_facts(result.dataset_id)
+            out["data"] = {
+                k: data_summary[k]
+                for k in ("episodes", "steps", "return_mean", "return_max", "length_mean")
+            }
+            for k in ("success_rate", "crash_rate"):
+                if k in data_summary:
+                    out["data"][k] = data_summary[k]
+            if data_summary.get("ref_max_score") is not None:
+                lo, hi = data_summary["ref_min_score"], data_summary["ref_max_score"]
+                out["data"]["normalized_score_mean"] = (
+                    100.0 * (data_summary["return_mean"] - lo) / (hi - lo)
+                )
+        grid = None
+        if evaluation == "grid":
+            top = data_summary["return_max"]
+            grid = [round(f * top, 6) for f in RTG_FRACTIONS]
+        evaluated = evaluate_bundle(
+            result.bundle_path,
+            episodes=spec["episodes"],
+            num_envs=spec["num_envs"],
+            seed=10_000 + 1000 * seed,
+            rtg_grid=grid,
+            progress=False,
+        )
+        out["methods"][label] = {
+            "metrics": evaluated.metrics,
+            "grid": evaluated.grid,
+            "stages_trained": [n for n, r in result.stages.items() if not r.cached],
+            "train_s": trained,
+            "eval_s": time.perf_counter() - started - trained,
+        }
+    path = combo_path(task, condition, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=2, default=float) + "\n")
+    tmp.replace(path)  # a killed run never leaves a half-written result
+    return out
+
+
+def cmd_run(args) -> None:
+    spec = TASKS[args.task]
+    conditions = args.conditions.split(",") if args.conditions else spec["conditions"]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    methods = args.methods.split(",") if args.methods else list(METHODS)
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        sys.exit(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
+    todo = [
+        (c, s)
+        for c in conditions
+        for s in seeds
+        if args.fresh or not combo_path(args.task, c, s).is_file()
+    ]
+    print(f"{args.task}: {len(todo)} of {len(conditions) * len(seeds)} (condition, seed) to run")
+    started = time.perf_counter()
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = {
+            pool.submit(run_combo, args.task, c, s, methods, str(Path(args.home).resolve())): (c, s)
+            for c, s in todo
+        }
+        for i, future in enumerate(as_completed(futures), 1):
+            c, s = futures[future]
+            try:
+                row = future.result()
+            except Exception as exc:  # one failed combination must not stop the others
+                print(f"[{i}/{len(todo)}] {spec['key']}={c} seed {s}: FAILED {exc!r}", flush=True)
+                continue
+            cells = ", ".join(
+                f"{m} {v['metrics'][spec['metrics'][0]]:.3g}" for m, v in row["methods"].items()
+            )
+            print(
+                f"[{i}/{len(todo)}] {c} s{s} ({time.perf_counter() - started:.0f}s): {cells}",
+                flush=True,
+            )
+    print(f"wall time {time.perf_counter() - started:.0f} s")
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, float("nan")
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return mean, math.sqrt(var / n)
+
+
+def cmd_report(args) -> None:
+    spec = TASKS[args.task]
+    files = sorted((RESULTS / "methods" / args.task).glob("*.json"))
+    if not files:
+        sys.exit(f"no results under {RESULTS / 'methods' / args.task}: run `run {args.task}` first")
+    rows = [json.loads(f.read_text()) for f in files]
+    conditions = [c for c in spec["conditions"] if any(r["condition"] == c for r in rows)]
+    methods = [m for m in METHODS if any(m in r["methods"] for r in rows)]
+    summary: dict = {"task": args.task, "key": spec["key"], "conditions": {}}
+    for c in conditions:
+        at = [r for r in rows if r["condition"] == c]
+        cell: dict = {"seeds": sorted(r["seed"] for r in at), "methods": {}, "data": {}}
+        for metric in ("return_mean", "success_rate", "crash_rate", "normalized_score_mean"):
+            vals = [r["data"][metric] for r in at if metric in r["data"]]
+            if vals:
+                cell["data"][metric] = mean_se(vals)
+        for m in methods:
+            cell["methods"][m] = {}
+            for metric in spec["metrics"] + ("train_s",):
+                if metric == "train_s":
+                    vals = [r["methods"][m]["train_s"] for r in at if m in r["methods"]]
+                else:
+                    vals = [
+                        r["methods"][m]["metrics"][metric]
+                        for r in at
+                        if m in r["methods"] and metric in r["methods"][m]["metrics"]
+                    ]
+                if vals:
+                    cell["methods"][m][metric] = mean_se(vals)
+        greedy = [backfill_recipe(r, Path(args.home)).get("greedy_success") for r in at]
+        if all(g is not None for g in greedy):
+            cell["data"]["greedy_success"] = mean_se(greedy)
+        optimum = [
+            r["methods"][m]["metrics"].get("optimal_success") for r in at for m in r["methods"]
+        ]
+        optimum = [o for o in optimum if o is not None]
+        if optimum:
+            cell["optimal_success"] = optimum[0]
+        pipeline_s = [sum(v["train_s"] + v["eval_s"] for v in r["methods"].values()) for r in at]
+        cell["all_methods_wall_s"] = mean_se(pipeline_s)
+        summary["conditions"][c] = cell
+
+    def fmt(pair, scale=1.0, digits=3):
+        mean, se = pair
+        return f"{scale * mean:.{digits}g} ± {scale * se:.2g}"
+
+    for metric in spec["metrics"]:
+        print(f"\n### {args.task}: {metric} (mean ± s.e. over seeds)\n")
+        header = [spec["title"]] + methods + ["data"]
+        if metric == "success_rate" and args.task.startswith("frozenlake"):
+            header += ["greedy behaviour (exact)", "optimum (exact)"]
+        print("| " + " | ".join(header) + " |")
+        print("|" + "---|" * len(header))
+        for c in conditions:
+            cell = summary["conditions"][c]
+            line = [f"{c} (n={len(cell['seeds'])})"]
+            line += [
+                fmt(cell["methods"][m][metric]) if metric in cell["methods"][m] else "-"
+                for m in methods
+            ]
+            line.append(fmt(cell["data"][metric]) if metric in cell["data"] else "-")
+            if metric == "success_rate" and args.task.startswith("frozenlake"):
+                greedy = cell["data"].get("greedy_success")
+                line.append(fmt(greedy) if greedy else "-")
+                line.append(f"{cell.get('optimal_success', float('nan')):.3f}")
+            print("| " + " | ".join(line) + " |")
+    print()
+    out = RESULTS / f"methods_{args.task}.json"
+    out.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out.relative_to(ROOT)}")
+    plot(args.task, summary, conditions, methods)
+
+
+def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    spec = TASKS[task]
+    shown = [m for m in spec["metrics"] if m != "return_mean" or len(spec["metrics"]) < 3]
+    fig = Figure(figsize=(5.2 * len(shown), 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    width = 0.8 / (len(methods) + 1)
+    xs = range(len(conditions))
+    for ax, metric in zip(axes, shown, strict=True):
+        for i, m in enumerate(methods + ["data"]):
+            means, errs = [], []
+            for c in conditions:
+                cell = summary["conditions"][c]
+                pair = (cell["data"] if m == "data" else cell["methods"][m]).get(metric)
+                means.append(pair[0] if pair else float("nan"))
+                errs.append(pair[1] if pair else 0.0)
+            offsets = [x - 0.4 + width * (i + 0.5) for x in xs]
+            color = "lightgrey" if m == "data" else None
+            ax.bar(offsets, means, width, yerr=errs, label=m, color=color, capsize=2)
+        if metric == "success_rate" and task.startswith("frozenlake"):
+            for x, c in zip(xs, conditions, strict=True):
+                opt = summary["conditions"][c].get("optimal_success")
+                if opt:
+                    ax.hlines(opt, x - 0.4, x + 0.4, colors="black", linestyles="--")
+        ax.set_xticks(list(xs), conditions)
+        ax.set_xlabel(spec["title"])
+        ax.set_ylabel(metric)
+    axes[0].legend(fontsize="small", ncol=2)
+    fig.suptitle(f"{task}: mean ± s.e. over seeds (bench budget; docs/results.md)")
+    fig.tight_layout()
+    path = ROOT / "docs" / f"results_{task}.png"
+    fig.savefig(path, format="png")
+    print(f"wrote {path.relative_to(ROOT)}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="train and evaluate every method")
+    run.add_argument("task", choices=sorted(TASKS))
+    run.add_argument("--conditions", default=None, help="comma-separated; default: the task's")
+    run.add_argument("--seeds", default="0,1,2,3,4")
+    run.add_argument("--methods", default=None, help=f"comma-separated of {list(METHODS)}")
+    run.add_argument("--workers", type=int, default=2)
+    run.add_argument("--home", default="/tmp/d2t2-bench", help="stage cache, datasets, MLflow")
+    run.add_argument("--fresh", action="store_true", help="rerun finished combinations too")
+    report = sub.add_parser("report", help="tables, plot and JSON from the results")
+    report.add_argument("task", choices=sorted(TASKS))
+    report.add_argument("--home", default="/tmp/d2t2-bench", help="where `run` made the datasets")
+    args = parser.parse_args()
+    (cmd_run if args.command == "run" else cmd_report)(args)
+
+
+if __name__ == "__main__":
+    main()

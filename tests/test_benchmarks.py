@@ -1,0 +1,72 @@
+"""benchmarks/methods.py's report: the figures docs/results.md quotes are computed right."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def methods(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("bench_methods", ROOT / "benchmarks/methods.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(module, "ROOT", tmp_path)
+    (tmp_path / "docs").mkdir()
+    return module
+
+
+def write_combo(module, condition, seed, successes):
+    row = {
+        "task": "frozenlake",
+        "condition": condition,
+        "seed": seed,
+        "budget": {"data.recipe_params.p": condition},
+        "data": {"return_mean": 0.1, "success_rate": 0.1},
+        "recipe": {"greedy_success": 0.7, "optimal_success": 0.8},
+        "methods": {
+            label: {
+                "metrics": {
+                    "return_mean": rate,
+                    "success_rate": rate,
+                    "pct_optimal": 100 * rate / 0.8,
+                    "optimal_success": 0.8,
+                },
+                "train_s": 1.0,
+                "eval_s": 0.5,
+            }
+            for label, rate in successes.items()
+        },
+    }
+    path = module.combo_path("frozenlake", condition, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(row))
+
+
+def test_report_gives_mean_and_standard_error_over_seeds(methods, tmp_path, capsys):
+    for seed, (bc, iql) in enumerate([(0.5, 0.7), (0.7, 0.8), (0.6, 0.9)]):
+        write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
+    methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path)))
+    summary = json.loads((tmp_path / "results" / "methods_frozenlake.json").read_text())
+    cell = summary["conditions"]["0.6"]
+    assert cell["seeds"] == [0, 1, 2]
+    mean, se = cell["methods"]["IQL"]["success_rate"]
+    assert mean == pytest.approx(0.8) and se == pytest.approx(0.1 / math.sqrt(3))
+    assert cell["data"]["greedy_success"][0] == pytest.approx(0.7)
+    assert cell["optimal_success"] == pytest.approx(0.8)
+    out = capsys.readouterr().out
+    assert "| 0.6 (n=3) | 0.6 ± 0.058 | 0.8 ± 0.058 |" in out
+    assert (tmp_path / "docs" / "results_frozenlake.png").stat().st_size > 0
+
+
+def test_report_without_results_says_what_to_run(methods, tmp_path):
+    with pytest.raises(SystemExit, match="run frozenlake"):
+        methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path)))
