@@ -318,6 +318,20 @@ def cmd_report(args) -> None:
         optimum = [o for o in optimum if o is not None]
         if optimum:
             cell["optimal_success"] = optimum[0]
+            for name, key in (("pct_optimal", "success_rate"), ("greedy_pct_optimal", None)):
+                vals = [
+                    100.0
+                    * (
+                        r["data"][key]
+                        if key
+                        else backfill_recipe(r, Path(args.home))["greedy_success"]
+                    )
+                    / optimum[0]
+                    for r in at
+                    if (key and key in r["data"]) or (not key and greedy and greedy[0] is not None)
+                ]
+                if vals:
+                    cell["data"][name] = mean_se(vals)
         pipeline_s = [sum(v["train_s"] + v["eval_s"] for v in r["methods"].values()) for r in at]
         cell["all_methods_wall_s"] = mean_se(pipeline_s)
         summary["conditions"][c] = cell
@@ -331,6 +345,8 @@ def cmd_report(args) -> None:
         header = [spec["title"]] + methods + ["data"]
         if metric == "success_rate" and args.task.startswith("frozenlake"):
             header += ["greedy behaviour (exact)", "optimum (exact)"]
+        if metric == "pct_optimal":
+            header.append("greedy behaviour (exact)")
         print("| " + " | ".join(header) + " |")
         print("|" + "---|" * len(header))
         for c in conditions:
@@ -345,6 +361,9 @@ def cmd_report(args) -> None:
                 greedy = cell["data"].get("greedy_success")
                 line.append(fmt(greedy) if greedy else "-")
                 line.append(f"{cell.get('optimal_success', float('nan')):.3f}")
+            if metric == "pct_optimal":
+                greedy = cell["data"].get("greedy_pct_optimal")
+                line.append(fmt(greedy) if greedy else "-")
             print("| " + " | ".join(line) + " |")
     print()
     out = RESULTS / f"methods_{args.task}.json"
@@ -354,38 +373,57 @@ def cmd_report(args) -> None:
 
 
 def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) -> None:
+    """One panel per metric. Numeric conditions (p, d_mark) as lines over the condition, as the
+    paper's Fig. 2; named ones (mazes) as grouped bars. The data's own figure in grey, and on
+    FrozenLake the exact greedy behaviour (BC's ceiling) dashed and the optimum dotted."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     spec = TASKS[task]
     shown = [m for m in spec["metrics"] if m != "return_mean" or len(spec["metrics"]) < 3]
-    fig = Figure(figsize=(5.2 * len(shown), 4.2), dpi=100)
+    fig = Figure(figsize=(5.0 * len(shown) + 1.6, 4.2), dpi=100)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    numeric = all(c.replace(".", "", 1).isdigit() for c in conditions)
+    xs = [float(c) for c in conditions] if numeric else list(range(len(conditions)))
     width = 0.8 / (len(methods) + 1)
-    xs = range(len(conditions))
+
+    def series(source: str, metric: str, name: str | None = None):
+        pairs = []
+        for c in conditions:
+            cell = summary["conditions"][c]
+            pairs.append(
+                (cell["data"] if source == "data" else cell["methods"][source]).get(name or metric)
+            )
+        means = [p[0] if p else float("nan") for p in pairs]
+        errs = [p[1] if p and p[1] == p[1] else 0.0 for p in pairs]
+        return means, errs
+
     for ax, metric in zip(axes, shown, strict=True):
         for i, m in enumerate(methods + ["data"]):
-            means, errs = [], []
-            for c in conditions:
-                cell = summary["conditions"][c]
-                pair = (cell["data"] if m == "data" else cell["methods"][m]).get(metric)
-                means.append(pair[0] if pair else float("nan"))
-                errs.append(pair[1] if pair else 0.0)
-            offsets = [x - 0.4 + width * (i + 0.5) for x in xs]
-            color = "lightgrey" if m == "data" else None
-            ax.bar(offsets, means, width, yerr=errs, label=m, color=color, capsize=2)
-        if metric == "success_rate" and task.startswith("frozenlake"):
-            for x, c in zip(xs, conditions, strict=True):
-                opt = summary["conditions"][c].get("optimal_success")
-                if opt:
-                    ax.hlines(opt, x - 0.4, x + 0.4, colors="black", linestyles="--")
-        ax.set_xticks(list(xs), conditions)
+            means, errs = series(m, metric)
+            style = {"color": "grey", "linestyle": ":"} if m == "data" else {}
+            if numeric:
+                ax.errorbar(xs, means, yerr=errs, label=m, marker="o", ms=3, capsize=2, **style)
+            else:
+                offsets = [x - 0.4 + width * (i + 0.5) for x in xs]
+                color = "lightgrey" if m == "data" else None
+                ax.bar(offsets, means, width, yerr=errs, label=m, color=color, capsize=2)
+        if task.startswith("frozenlake") and metric in ("success_rate", "pct_optimal"):
+            name = "greedy_success" if metric == "success_rate" else "greedy_pct_optimal"
+            means, _ = series("data", metric, name)
+            ax.plot(xs, means, "k--", label="greedy behaviour (exact)")
+            if metric == "success_rate":
+                opt = [summary["conditions"][c].get("optimal_success") for c in conditions]
+                ax.plot(xs, opt, "k:", lw=2, label="optimum (exact)")
+        if not numeric:
+            ax.set_xticks(xs, conditions)
         ax.set_xlabel(spec["title"])
         ax.set_ylabel(metric)
-    axes[0].legend(fontsize="small", ncol=2)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center right", fontsize="small")
     fig.suptitle(f"{task}: mean ± s.e. over seeds (bench budget; docs/results.md)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1 - 1.6 / (5.0 * len(shown) + 1.6), 1))
     path = ROOT / "docs" / f"results_{task}.png"
     fig.savefig(path, format="png")
     print(f"wrote {path.relative_to(ROOT)}")
