@@ -384,7 +384,7 @@ def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) ->
     fig = Figure(figsize=(5.0 * len(shown) + 1.6, 4.2), dpi=100)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(shown), squeeze=False)[0]
-    numeric = all(c.replace(".", "", 1).isdigit() for c in conditions)
+    numeric = len(conditions) > 1 and all(c.replace(".", "", 1).isdigit() for c in conditions)
     xs = [float(c) for c in conditions] if numeric else list(range(len(conditions)))
     width = 0.8 / (len(methods) + 1)
 
@@ -402,7 +402,7 @@ def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) ->
     for ax, metric in zip(axes, shown, strict=True):
         for i, m in enumerate(methods + ["data"]):
             means, errs = series(m, metric)
-            style = {"color": "grey", "linestyle": ":"} if m == "data" else {}
+            style = {"color": "black", "linestyle": ":", "alpha": 0.6} if m == "data" else {}
             if numeric:
                 ax.errorbar(xs, means, yerr=errs, label=m, marker="o", ms=3, capsize=2, **style)
             else:
