@@ -225,3 +225,19 @@ def test_a_file_store_uri_is_refused_clearly(monkeypatch):
     monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
     with pytest.raises(TrackingError, match="sqlite:///"):
         tracking.check_reachable("file:///tmp/mlruns")
+
+
+def _open_store(uri: str) -> str:
+    client = tracking._client(uri)
+    return client.create_experiment(f"race-{__import__('os').getpid()}")
+
+
+def test_processes_opening_a_new_sqlite_store_at_once_all_succeed(tmp_path):
+    """A fresh sqlite store is migrated on first open; concurrent first opens must not race."""
+    import multiprocessing
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with multiprocessing.get_context("spawn").Pool(4) as pool:
+        ids = pool.map(_open_store, [uri] * 4)
+    assert len(set(ids)) == 4
+    assert len(MlflowClient(tracking_uri=uri).search_experiments()) >= 4

@@ -133,7 +133,17 @@ def _client(uri: str):
     # The fluent API (log_model, artifacts download) reads the global URI: keep both aligned.
     mlflow.set_tracking_uri(uri)
     mlflow.set_registry_uri(uri)
-    return MlflowClient(tracking_uri=uri, registry_uri=uri)
+    if not uri.startswith("sqlite:///"):
+        return MlflowClient(tracking_uri=uri, registry_uri=uri)
+    from d2t2.pipeline import file_lock
+
+    # Two processes opening a new sqlite store at once both run its schema migration and one
+    # fails ("Online migration expected to match one row"): open it one at a time.
+    with file_lock(Path(uri.removeprefix("sqlite:///"))):
+        client = MlflowClient(tracking_uri=uri, registry_uri=uri)
+        client.search_experiments(max_results=1)
+        client.search_registered_models(max_results=1)
+    return client
 
 
 def _artifact_location(uri: str, experiment: str) -> str | None:
