@@ -132,26 +132,20 @@ def recipe_facts(dataset_id: str) -> dict:
 
 
 def backfill_recipe(row: dict, home: Path) -> dict:
-    """``recipe`` for result files written before it was recorded: the dataset of the same
-    recipe parameters and seed under ``home``."""
+    """``recipe`` for result files written before it was recorded: the facts of the dataset
+    the row's config names (the same id the pipeline made it under)."""
     if "recipe" in row:
         return row["recipe"]
-    wanted = {
-        k.removeprefix("data.recipe_params."): str(v)
-        for k, v in row["budget"].items()
-        if k.startswith("data.recipe_params.")
-    }
-    for path in (home / "minari" / "d2t2").glob("*/data/metadata.json"):
-        facts = json.loads(json.loads(path.read_text()).get("d2t2_recipe") or "{}")
-        params = {k: str(v) for k, v in facts.get("params", {}).items()}
-        same = all(
-            params.get(k) in (v, str(float(v)) if v.replace(".", "").isdigit() else v)
-            for k, v in wanted.items()
-        )
-        if same and facts.get("seed") == row["seed"] and facts.get("episodes"):
-            facts.pop("stats", None)
-            return facts
-    return {}
+    os.environ.setdefault("MINARI_DATASETS_PATH", str(home / "minari"))
+    from d2t2.config import load_experiment, to_plain
+    from d2t2.pipeline import recipe_dataset_id
+
+    experiment = TASKS[row["task"]]["experiment"]
+    data = to_plain(load_experiment(f"{experiment}-bc", row["budget"]))["data"]
+    try:
+        return recipe_facts(recipe_dataset_id(data))
+    except Exception:  # the dataset is not under this home: no recipe facts for the row
+        return {}
 
 
 def run_combo(task: str, condition: str, seed: int, methods: list[str], home: str) -> dict:

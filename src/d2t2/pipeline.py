@@ -212,6 +212,13 @@ def evaluate_pipeline_bundle(result: PipelineResult, home: Path, progress: bool)
 # --- the dataset -----------------------------------------------------------------------------
 
 
+def recipe_dataset_id(data: dict[str, Any]) -> str:
+    """The id of a recipe dataset: it hashes (recipe, params, seed, episodes)."""
+    params = {k: str(v) for k, v in (data.get("recipe_params") or {}).items()}
+    digest = config_hash(data["recipe"], params, data.get("seed", 0), data.get("episodes"))[:10]
+    return f"d2t2/{data['recipe']}-{digest}-v0"
+
+
 def ensure_dataset(data: dict[str, Any]) -> str:
     """The dataset id to train on, making it with its recipe the first time.
 
@@ -225,8 +232,7 @@ def ensure_dataset(data: dict[str, Any]) -> str:
 
     recipe = data["recipe"]
     params = {k: str(v) for k, v in (data.get("recipe_params") or {}).items()}
-    digest = config_hash(recipe, params, data.get("seed", 0), data.get("episodes"))[:10]
-    dataset_id = f"d2t2/{recipe}-{digest}-v0"
+    dataset_id = recipe_dataset_id(data)
     with file_lock(minari_root() / dataset_id):
         if (minari_root() / dataset_id / "data" / "metadata.json").is_file():
             return dataset_id
