@@ -8,25 +8,15 @@ crash rate on the evaluation episodes of ``methods.py``, and the correlation of 
 actions with the dataset's on the dataset's states.
 """
 
-import importlib.util
-import os
 import sys
-from pathlib import Path
 
-HOME = os.environ.setdefault("D2T2_HOME", "/tmp/d2t2-bench")
-os.environ.setdefault("MINARI_DATASETS_PATH", f"{HOME}/minari")
-os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{HOME}/mlflow.db")
+from bench_setup import bench_methods, use_bench_home
+
+use_bench_home()
+methods = bench_methods()
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
-torch.set_num_threads(1)
-torch.set_flush_denormal(True)
-spec = importlib.util.spec_from_file_location(
-    "bench_methods", Path(__file__).resolve().parents[1] / "methods.py"
-)
-methods = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(methods)
 
 from d2t2.data.sources import load_trajectories  # noqa: E402
 from d2t2.evaluation import evaluate_bundle  # noqa: E402

@@ -9,25 +9,15 @@ steps of argmax_a Q(s, a) and of the IQL actor, next to the optimum. Extra ``key
 pipeline overrides (e.g. ``stages.value.trainer.max_steps=10000``).
 """
 
-import importlib.util
-import os
 import sys
-from pathlib import Path
 
-HOME = os.environ.setdefault("D2T2_HOME", "/tmp/d2t2-bench")
-os.environ.setdefault("MINARI_DATASETS_PATH", f"{HOME}/minari")
-os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{HOME}/mlflow.db")
+from bench_setup import bench_methods, use_bench_home
+
+use_bench_home()
+methods = bench_methods()
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
-torch.set_num_threads(1)
-torch.set_flush_denormal(True)
-spec = importlib.util.spec_from_file_location(
-    "bench_methods", Path(__file__).resolve().parents[1] / "methods.py"
-)
-methods = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(methods)
 
 from d2t2.envs.frozenlake import (  # noqa: E402
     finite_horizon_value_iteration,

@@ -1,0 +1,27 @@
+"""What the diagnostics share: the bench run's folders and its budget (``benchmarks/methods.py``)."""
+
+import importlib.util
+import os
+from pathlib import Path
+
+
+def use_bench_home(default: str = "/tmp/d2t2-bench") -> str:
+    """Point the pipeline, Minari and MLflow at the bench run's folders (before d2t2 imports)."""
+    home = os.environ.setdefault("D2T2_HOME", default)
+    os.environ.setdefault("MINARI_DATASETS_PATH", f"{home}/minari")
+    os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{home}/mlflow.db")
+    import torch
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    return home
+
+
+def bench_methods():
+    """``benchmarks/methods.py`` as a module (BENCH, TASKS)."""
+    spec = importlib.util.spec_from_file_location(
+        "bench_methods", Path(__file__).resolve().parents[1] / "methods.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
