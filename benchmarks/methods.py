@@ -312,20 +312,12 @@ def cmd_report(args) -> None:
         optimum = [o for o in optimum if o is not None]
         if optimum:
             cell["optimal_success"] = optimum[0]
-            for name, key in (("pct_optimal", "success_rate"), ("greedy_pct_optimal", None)):
-                vals = [
-                    100.0
-                    * (
-                        r["data"][key]
-                        if key
-                        else backfill_recipe(r, Path(args.home))["greedy_success"]
-                    )
-                    / optimum[0]
-                    for r in at
-                    if (key and key in r["data"]) or (not key and greedy and greedy[0] is not None)
-                ]
-                if vals:
-                    cell["data"][name] = mean_se(vals)
+            opt = optimum[0]
+            data_success = [r["data"]["success_rate"] for r in at if "success_rate" in r["data"]]
+            if data_success:
+                cell["data"]["pct_optimal"] = mean_se([100.0 * x / opt for x in data_success])
+            if all(g is not None for g in greedy):
+                cell["data"]["greedy_pct_optimal"] = mean_se([100.0 * g / opt for g in greedy])
         pipeline_s = [sum(v["train_s"] + v["eval_s"] for v in r["methods"].values()) for r in at]
         cell["all_methods_wall_s"] = mean_se(pipeline_s)
         summary["conditions"][c] = cell

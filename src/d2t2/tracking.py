@@ -120,6 +120,10 @@ def _translated(what: str, uri: str) -> Iterator[None]:
         ) from None
 
 
+#: sqlite stores this process has already opened (and so migrated) under the lock.
+_OPENED_SQLITE: set[str] = set()
+
+
 def _client(uri: str):
     import logging
 
@@ -133,16 +137,17 @@ def _client(uri: str):
     # The fluent API (log_model, artifacts download) reads the global URI: keep both aligned.
     mlflow.set_tracking_uri(uri)
     mlflow.set_registry_uri(uri)
-    if not uri.startswith("sqlite:///"):
+    if not uri.startswith("sqlite:///") or uri in _OPENED_SQLITE:
         return MlflowClient(tracking_uri=uri, registry_uri=uri)
     from d2t2.pipeline import file_lock
 
     # Two processes opening a new sqlite store at once both run its schema migration and one
-    # fails ("Online migration expected to match one row"): open it one at a time.
+    # fails ("Online migration expected to match one row"): open it one at a time, once.
     with file_lock(Path(uri.removeprefix("sqlite:///"))):
         client = MlflowClient(tracking_uri=uri, registry_uri=uri)
         client.search_experiments(max_results=1)
         client.search_registered_models(max_results=1)
+    _OPENED_SQLITE.add(uri)
     return client
 
 
