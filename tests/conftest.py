@@ -71,7 +71,8 @@ TRAINED_STAGES = ("value", "guidance", "latent", "policy")
 
 @pytest.fixture(scope="session")
 def mlflow_server(tmp_path_factory, mlflow_template_db):
-    """A real ``mlflow server`` on 127.0.0.1 (sqlite backend, served artifacts) for the session."""
+    """A real ``mlflow server`` on 127.0.0.1 (sqlite backend, served artifacts) for the session;
+    tests that use it are marked ``tests.mlflow_server.on_the_server``."""
     from tests.mlflow_server import start_server
 
     server = start_server(tmp_path_factory.mktemp("mlflow-server"), mlflow_template_db)

@@ -19,6 +19,13 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
+#: Tests that use the session's ``mlflow_server`` fixture carry this mark, so that pyproject's
+#: ``--dist loadgroup`` runs them on one xdist worker and the server (~50 s to start on a busy
+#: 2-core machine) starts once, not once per worker.
+on_the_server = pytest.mark.xdist_group("mlflow-server")
+
 
 def migrated_database(path: Path) -> Path:
     from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore

@@ -27,6 +27,9 @@ TOKENED = [
     if rec.token not in (None, "none") and rec.actor == "transformer"
 ]
 EPISODES = 6  # replayed per method; Tailgate's are up to 40 steps against a 5-step context
+#: one xdist worker for the module (pyproject's ``--dist loadgroup``), so that both tests of a
+#: method find its pipeline in the module's stage cache instead of training it again
+pytestmark = pytest.mark.xdist_group("conditioning")
 
 
 @pytest.fixture(scope="module")

@@ -12,16 +12,20 @@ from d2t2.methods import METHODS
 from d2t2.pipeline import run_pipeline
 from d2t2.serving.bundle import load_bundle
 
-TASKS = ("frozenlake", "tailgate", "gambling", "pointmaze")
 CONFIGURED = [m for m in METHODS if not METHODS[m].diagnostic]
 #: ablations run as `method=NAME` on a task's experiment, once each on the smallest task
 DIAGNOSTIC = [m for m in METHODS if METHODS[m].diagnostic]
-
-
-@pytest.mark.parametrize(
-    ("task", "method"),
-    [(t, m) for t in TASKS for m in CONFIGURED] + [("gambling", m) for m in DIAGNOSTIC],
+#: Every method on the smallest discrete task and on a continuous one; the other tasks (their
+#: recipes, envs and task settings) with the paper's and our full stage sets. Every
+#: ``TASK-METHOD`` config is loaded against its schema in tests/test_configs.py.
+SMOKE_RUNS = (
+    [(t, m) for t in ("gambling", "tailgate") for m in CONFIGURED]
+    + [(t, m) for t in ("frozenlake", "pointmaze") for m in ("d2t2", "d2t2-steer")]
+    + [("gambling", m) for m in DIAGNOSTIC]
 )
+
+
+@pytest.mark.parametrize(("task", "method"), SMOKE_RUNS)
 def test_every_experiment_runs_in_smoke_mode(task, method, tmp_path):
     if task == "pointmaze":
         pytest.importorskip("gymnasium_robotics")

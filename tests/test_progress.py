@@ -23,13 +23,12 @@ def test_rich_on_a_terminal_lines_elsewhere():
 
 
 def test_a_piped_smoke_run_prints_a_few_lines_one_per_milestone(tmp_path):
-    env = {**os.environ, "D2T2_HOME": str(tmp_path / "home")}
-    env["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    # the test's own (already migrated) MLflow store and D2T2 home, from conftest
     done = subprocess.run(
-        [sys.executable, "-m", "d2t2.cli", "run", "frozenlake-d2t2", "--smoke"],
+        [sys.executable, "-m", "d2t2.cli", "run", "gambling-d2t2", "--smoke"],
         capture_output=True,
         text=True,
-        env=env,
+        env=os.environ.copy(),
         cwd=tmp_path,
         timeout=600,
     )

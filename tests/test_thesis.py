@@ -56,12 +56,8 @@ def first_decision_gambled(traces) -> float:
     return float(np.mean([n == "gamble" for n in names]))
 
 
-@pytest.fixture(scope="module")
-def outcomes(tmp_path_factory):
-    home = tmp_path_factory.mktemp("thesis")
+def _outcomes(home, runs) -> dict:
     out = {}
-    runs = [(m, 0) for m in ("dt", "vdt", "iql", "bc", "d2t2-n")]
-    runs += [("d2t2-steer-n", seed) for seed in STEERING_SEEDS]
     for method, seed in runs:
         result = run_pipeline(
             f"gambling-{method}",
@@ -82,12 +78,32 @@ def outcomes(tmp_path_factory):
     return out
 
 
+# The baselines and ours are two fixtures in two xdist groups (pyproject's ``--dist
+# loadgroup``): each is computed once, on one worker, and the two run side by side.
+@pytest.fixture(scope="module")
+def outcomes(tmp_path_factory):
+    """Every baseline on seed 0's data, sharing its value stage through one stage cache."""
+    runs = [(m, 0) for m in ("dt", "vdt", "iql", "bc", "d2t2-n")]
+    return _outcomes(tmp_path_factory.mktemp("thesis"), runs)
+
+
+@pytest.fixture(scope="module")
+def steering_outcomes(tmp_path_factory):
+    runs = [("d2t2-steer-n", seed) for seed in STEERING_SEEDS]
+    return _outcomes(tmp_path_factory.mktemp("thesis-steering"), runs)
+
+
+baselines = pytest.mark.xdist_group("thesis-baselines")
+
+
+@baselines
 def test_dt_conditioned_on_the_top_return_gambles(outcomes):
     dt = outcomes["dt"]
     assert dt["first"] > 0.5 and dt["all"] > 0.5, dt
     assert dt["return"] < 0.0, dt  # gambling loses 5 a decision in expectation
 
 
+@baselines
 @pytest.mark.parametrize("method", ["vdt", "iql"])
 def test_value_guided_methods_take_the_sure_action(outcomes, method):
     got, dt = outcomes[method], outcomes["dt"]
@@ -95,6 +111,7 @@ def test_value_guided_methods_take_the_sure_action(outcomes, method):
     assert abs(OPTIMUM - got["return"]) < abs(OPTIMUM - dt["return"]), (got, dt)
 
 
+@baselines
 def test_the_papers_d2t2_gambles_as_often_as_behaviour_cloning(outcomes):
     """Algorithm 2 trains the policy on g_zeta's prediction, a function of the history it
     already reads, so it converges to behaviour cloning (docs/methods.md, the proof)."""
@@ -102,11 +119,12 @@ def test_the_papers_d2t2_gambles_as_often_as_behaviour_cloning(outcomes):
     assert abs(d2t2["first"] - bc["first"]) <= BC_TOLERANCE, (d2t2, bc)
 
 
+@pytest.mark.xdist_group("thesis-steering")
 @pytest.mark.parametrize("seed", STEERING_SEEDS)
-def test_the_steering_method_takes_the_sure_action_at_every_decision(outcomes, seed):
+def test_the_steering_method_takes_the_sure_action_at_every_decision(steering_outcomes, seed):
     """Ours (docs/methods.md): among the targets g_zeta finds likely, the steering actor pursues
     the one whose action the critic values most, so it never gambles."""
-    got = outcomes["d2t2-steer-n" if seed == 0 else f"d2t2-steer-n@{seed}"]
+    got = steering_outcomes["d2t2-steer-n" if seed == 0 else f"d2t2-steer-n@{seed}"]
     assert got["all"] == 0.0 and got["return"] == OPTIMUM, got
 
 

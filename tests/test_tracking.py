@@ -23,7 +23,7 @@ from d2t2.errors import TrackingError
 from d2t2.pipeline import run_pipeline
 from d2t2.serving import History, predict_actions
 from d2t2.serving.bundle import PICKLE_SUFFIXES, load_bundle
-from tests.mlflow_server import free_port
+from tests.mlflow_server import free_port, on_the_server
 
 
 def use_trained_cache(monkeypatch, trained, uri: str | None = None) -> None:
@@ -70,7 +70,7 @@ def test_pipeline_run_logs_config_dataset_code_stages_and_registers(trained_pipe
     assert "config/experiment.yaml" in artifacts
     plots = {a.path for a in client.list_artifacts(tracked.run_id, "plots")}
     assert "plots/training.png" in plots
-    # every stage fit is a child run with per-step metrics, the stage YAML and a plot
+    # every stage fit is a child run with per-step metrics and the stage YAML
     assert set(tracked.stage_runs) == {"value", "guidance", "latent", "policy"}
     for name, stage_run_id in tracked.stage_runs.items():
         stage_run = client.get_run(stage_run_id)
@@ -82,7 +82,6 @@ def test_pipeline_run_logs_config_dataset_code_stages_and_registers(trained_pipe
             assert [m.step for m in history] == [0, 1, 2, 3]
         names = {a.path for a in client.list_artifacts(stage_run_id, "config")}
         assert names == {"config/stage.yaml"}
-        assert client.list_artifacts(stage_run_id, "plots")
     # the registered version: pyfunc from code + the bundle, no pickle anywhere
     registered = tracked.registered
     assert (registered.name, registered.version) == ("tailgate-d2t2", "1")
@@ -147,6 +146,7 @@ def test_pyfunc_predicts_one_action_per_history_as_the_policy_does(trained_pipel
     np.testing.assert_allclose(first, expected[:1], rtol=1e-5, atol=1e-6)
 
 
+@on_the_server
 def test_run_against_a_server_logs_stage_runs_and_registers(
     trained_pipeline, mlflow_server, monkeypatch, capsys
 ):
@@ -306,6 +306,7 @@ def test_a_server_that_stops_answering_gives_up_within_a_minute_in_one_line(
     assert worst_case <= 60
 
 
+@on_the_server
 def test_a_server_gone_mid_training_stops_the_run_in_one_line(mlflow_server, monkeypatch, capsys):
     from lightning.pytorch.loggers import MLFlowLogger
 

@@ -21,6 +21,7 @@ from mlflow.tracking import MlflowClient
 from d2t2 import tracking, worker
 from d2t2.cli import main
 from d2t2.worker import run_worker
+from tests.mlflow_server import on_the_server
 
 MODEL = "tailgate-d2t2"
 
@@ -86,7 +87,7 @@ def fake_engine(monkeypatch):
 # --- the real engine, both backends ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "server"])
+@pytest.mark.parametrize("backend", ["sqlite", pytest.param("server", marks=on_the_server)])
 def test_worker_evaluates_each_version_once_and_records_the_result(
     backend, trained_pipeline, monkeypatch, capsys, request
 ):
@@ -331,6 +332,7 @@ def _stress_registry(uri: str, names: list[str], versions: int) -> None:
             c.create_model_version(name, source, run.info.run_id, await_creation_for=0)
 
 
+@on_the_server
 @pytest.mark.slow
 def test_concurrent_workers_on_a_server_evaluate_each_pair_exactly_once(
     tmp_path, mlflow_server, monkeypatch
@@ -384,6 +386,7 @@ def test_concurrent_workers_on_a_server_evaluate_each_pair_exactly_once(
         assert tags[f"d2t2.eval.{h}.run_id"] == pair_runs[0].info.run_id
 
 
+@on_the_server
 def test_a_claim_is_a_compare_and_set_on_the_server(mlflow_server, monkeypatch):
     """The premise of exactly-once evaluation: of the workers claiming an attempt at once,
     exactly one wins and every other reads the winner back; a claim cannot be changed, and the

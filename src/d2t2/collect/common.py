@@ -70,6 +70,8 @@ class Recipe:
     int, float, str or ``Literal``); it may define ``problems() -> dict[key, reason]`` for range
     checks. ``collect(params, seed, episodes, advance)`` must call ``advance()`` once per episode.
     ``check_available()`` raises :class:`ConfigError` when an optional dependency is missing.
+    ``smoke_params``: what ``--smoke`` shrinks besides the episode count (e.g. Monte Carlo
+    reference estimates, which cost a smoke run more than all its training).
     """
 
     name: str
@@ -79,6 +81,7 @@ class Recipe:
     default_id: Callable[[Any], str]
     collect: Callable[[Any, int, int, Callable[[], None]], Collected]
     check_available: Callable[[], None] = lambda: None
+    smoke_params: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def valid_keys(params_cls: type) -> str:

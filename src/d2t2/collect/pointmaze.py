@@ -219,4 +219,5 @@ RECIPE = Recipe(
     ),
     collect=_collect,
     check_available=check_available,
+    smoke_params={"ref_episodes": 2},
 )

@@ -149,4 +149,6 @@ RECIPE = Recipe(
         f"tailgate-d{id_part(params.d_mark)}", params, in_stem=("d_mark",)
     ),
     collect=_collect,
+    # 14 references x 300 episodes took ~20 s of a ~30 s smoke run
+    smoke_params={"ref_episodes": 10},
 )

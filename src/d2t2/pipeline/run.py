@@ -31,7 +31,8 @@ from d2t2.methods import Method, get_method
 from d2t2.pipeline.stage_runner import StageResult, run_stage, stage_key, stage_params
 
 #: What ``--smoke`` shrinks: a handful of steps per stage, a small dataset, two episodes of
-#: evaluation. Stage budgets are set per configured stage (see :func:`smoke_overrides`).
+#: evaluation. Stage budgets are set per configured stage and the recipe's own costs by its
+#: ``smoke_params`` (see :func:`smoke_overrides`).
 SMOKE_DATA = {"data.episodes": 40, "data.batches_per_epoch": 4, "data.batch_size": 8}
 SMOKE_STEPS = 4
 
@@ -57,8 +58,13 @@ class PipelineResult:
 
 def smoke_overrides(experiment: str) -> dict[str, Any]:
     """Overrides that make any experiment finish in seconds (tests, install checks)."""
+    from d2t2.collect import get_recipe
+
     cfg = load_experiment(experiment)
     overrides: dict[str, Any] = dict(SMOKE_DATA)
+    if cfg.data.recipe is not None:
+        for key, value in get_recipe(cfg.data.recipe).smoke_params.items():
+            overrides[f"data.recipe_params.{key}"] = value
     overrides["evaluation.episodes"] = 2
     overrides["evaluation.num_envs"] = 2
     for stage_name in cfg.stages:

@@ -78,8 +78,10 @@ def _stage_logger_class():
 
     class StageLogger(MLFlowLogger):
         """Lightning's MLflow logger whose failures are one :class:`TrackingError` line (a
-        server gone mid-fit stops the fit within MLflow's bounded retries), and which adds a
-        plot of the run's metric curves when the fit ends well."""
+        server gone mid-fit stops the fit within MLflow's bounded retries). No plot of its own:
+        MLflow charts a stage run's metric histories, and the pipeline run's
+        ``plots/training.png`` draws every stage's losses (a figure per stage cost a smoke run
+        ~1 s each, more than its training; docs/benchmarks.md, "Per-run overhead")."""
 
         def __init__(self, tracking_session: Session, run_id: str, what: str) -> None:
             super().__init__(tracking_uri=tracking_session.uri, run_id=run_id)
@@ -112,37 +114,48 @@ def _stage_logger_class():
                     pass
                 return
             with s.call(f"ending the MLflow run of {self._what}"):
-                if self._initialized:
-                    _log_curves(self.experiment, self.run_id, {"": self.run_id}, "plots/curves.png")
                 super().finalize(status)
 
     return StageLogger
 
 
 def _log_curves(client, run_id: str, sources: Mapping[str, str], artifact: str, only=None) -> None:
-    """One panel per metric history of the ``sources`` runs (label -> run id) into ``run_id``."""
+    """One panel per ``sources`` run (label -> run id), a line per metric history, into
+    ``run_id``. Per-step and per-epoch copies of a metric are both drawn (``*_step`` / ``*_epoch``)."""
     from matplotlib.figure import Figure
 
     panels = []
     for label, source in sources.items():
+        lines = []
         for key in sorted(client.get_run(source).data.metrics):
             if key == "epoch" or (only is not None and not only(key)):
                 continue
             history = client.get_metric_history(source, key)
             if history:
-                panels.append((f"{label} {key}".strip(), history))
+                lines.append((key, sorted((m.step, m.value) for m in history)))
+        if lines:
+            panels.append((label, lines))
     if not panels:
         return
-    cols = min(3, len(panels))
+    cols = min(2, len(panels))
     rows = -(-len(panels) // cols)
-    figure = Figure(figsize=(4 * cols, 2.6 * rows), layout="constrained")
-    for i, (title, history) in enumerate(panels):
+    # A fixed layout and one panel per stage: matplotlib's constrained layout and its text
+    # measuring cost ~0.2 s a panel, more than a smoke stage's training (docs/benchmarks.md).
+    figure = Figure(figsize=(6 * cols, 3.2 * rows))
+    inch = 1 / (3.2 * rows)  # of the figure's height: margins for the titles and step labels
+    figure.subplots_adjust(
+        left=0.07, right=0.98, bottom=0.45 * inch, top=1 - 0.3 * inch, wspace=0.2, hspace=0.55
+    )
+    for i, (title, lines) in enumerate(panels):
         axes = figure.add_subplot(rows, cols, i + 1)
-        points = sorted((m.step, m.value) for m in history)
-        axes.plot([s for s, _ in points], [v for _, v in points])
-        axes.set_title(title, fontsize=9)
+        for key, points in lines:
+            axes.plot([s for s, _ in points], [v for _, v in points], label=key, linewidth=1)
+        if all(v > 0 for _, points in lines for _, v in points):
+            axes.set_yscale("log")  # losses of one stage differ by orders of magnitude
+        axes.set_title(title or "metrics", fontsize=9)
         axes.set_xlabel("step", fontsize=8)
         axes.tick_params(labelsize=7)
+        axes.legend(fontsize=6, loc="upper right")
     client.log_figure(run_id, figure, artifact)
 
 
