@@ -199,3 +199,18 @@ def test_an_env_other_than_the_datas_is_refused_before_training(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert code == 2 and "set env.id=PointMaze_Medium-v3" in err and "\n" not in err
     assert not (tmp_path / "stages").exists()
+
+
+def test_smoke_also_shrinks_what_the_recipe_says_and_an_override_still_wins():
+    """Tailgate's Monte Carlo references (14 drivers x 300 episodes) cost a smoke run more than
+    its training: ``--smoke`` takes the recipe's ``smoke_params`` too."""
+    from d2t2.collect import get_recipe
+    from d2t2.pipeline import resolve_config, smoke_overrides
+
+    assert get_recipe("tailgate").smoke_params == {"ref_episodes": 10}
+    assert smoke_overrides("tailgate-d2t2")["data.recipe_params.ref_episodes"] == 10
+    assert resolve_config("tailgate-d2t2", smoke=True).data.recipe_params["ref_episodes"] == 10
+    mine = resolve_config("tailgate-d2t2", ["data.recipe_params.ref_episodes=5"], smoke=True)
+    assert mine.data.recipe_params["ref_episodes"] == 5
+    assert "ref_episodes" not in resolve_config("tailgate-d2t2").data.recipe_params
+    assert not any("recipe_params" in k for k in smoke_overrides("gambling-d2t2"))
