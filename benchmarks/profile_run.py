@@ -50,32 +50,43 @@ def fresh_home():
                     os.environ[k] = v
 
 
-class PartTimer:
-    """Wall time of named parts, by wrapping the functions the pipeline calls."""
+class Patches:
+    """Functions replaced by wrappers of them, put back by :meth:`restore`."""
 
     def __init__(self):
-        self.parts: dict[str, float] = {}
         self._undo = []
 
-    def wrap(self, owner, attr: str, name):
+    def patch(self, owner, attr: str, make_wrapper) -> None:
         original = getattr(owner, attr)
-        timer = self
-
-        def timed(*args, **kwargs):
-            label = name(*args, **kwargs) if callable(name) else name
-            start = time.perf_counter()
-            try:
-                return original(*args, **kwargs)
-            finally:
-                timer.parts[label] = timer.parts.get(label, 0.0) + time.perf_counter() - start
-
-        setattr(owner, attr, timed)
+        setattr(owner, attr, make_wrapper(original))
         self._undo.append((owner, attr, original))
 
-    def restore(self):
+    def restore(self) -> None:
         for owner, attr, original in reversed(self._undo):
             setattr(owner, attr, original)
         self._undo.clear()
+
+
+class PartTimer(Patches):
+    """Wall time of named parts, by wrapping the functions the pipeline calls."""
+
+    def __init__(self):
+        super().__init__()
+        self.parts: dict[str, float] = {}
+
+    def wrap(self, owner, attr: str, name) -> None:
+        def make_wrapper(original):
+            def timed(*args, **kwargs):
+                label = name(*args, **kwargs) if callable(name) else name
+                start = time.perf_counter()
+                try:
+                    return original(*args, **kwargs)
+                finally:
+                    self.parts[label] = self.parts.get(label, 0.0) + time.perf_counter() - start
+
+            return timed
+
+        self.patch(owner, attr, make_wrapper)
 
 
 @contextmanager
@@ -143,37 +154,31 @@ def timed_run(experiment: str, overrides: dict) -> dict:
     }
 
 
-class NestedTimer:
+class NestedTimer(Patches):
     """Wall time spent inside any of the wrapped calls, counted once where they nest."""
 
     def __init__(self):
+        super().__init__()
         self.seconds = 0.0
         self._depth = 0
         self._start = 0.0
-        self._undo = []
 
-    def wrap(self, owner, attr: str):
-        original = getattr(owner, attr)
-        timer = self
+    def wrap(self, owner, attr: str) -> None:
+        def make_wrapper(original):
+            def timed(*args, **kwargs):
+                if self._depth == 0:
+                    self._start = time.perf_counter()
+                self._depth += 1
+                try:
+                    return original(*args, **kwargs)
+                finally:
+                    self._depth -= 1
+                    if self._depth == 0:
+                        self.seconds += time.perf_counter() - self._start
 
-        def timed(*args, **kwargs):
-            if timer._depth == 0:
-                timer._start = time.perf_counter()
-            timer._depth += 1
-            try:
-                return original(*args, **kwargs)
-            finally:
-                timer._depth -= 1
-                if timer._depth == 0:
-                    timer.seconds += time.perf_counter() - timer._start
+            return timed
 
-        setattr(owner, attr, timed)
-        self._undo.append((owner, attr, original))
-
-    def restore(self):
-        for owner, attr, original in reversed(self._undo):
-            setattr(owner, attr, original)
-        self._undo.clear()
+        self.patch(owner, attr, make_wrapper)
 
 
 @contextmanager
