@@ -34,7 +34,8 @@ def gemm_gflops(dtype, n: int = 1024, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - start) / 1e9
 
 
-def updates_per_s(context: int, sample: int, layers: int, bf16: bool, updates: int) -> float:
+def update_step(context: int, sample: int, layers: int, bf16: bool):
+    """One AdamW update of a 64-wide transformer on a fixed batch of 64 samples (a function)."""
     torch.manual_seed(0)
     model = TrajectoryTransformer(16, 4, True, 1, True, context, 64, layers, 4, 0.1, 128)
     opt = torch.optim.AdamW(model.parameters(), 3e-4)
@@ -52,6 +53,11 @@ def updates_per_s(context: int, sample: int, layers: int, bf16: bool, updates: i
         loss.backward()
         opt.step()
 
+    return step
+
+
+def updates_per_s(context: int, sample: int, layers: int, bf16: bool, updates: int) -> float:
+    step = update_step(context, sample, layers, bf16)
     for _ in range(5):
         step()
     start = time.perf_counter()

@@ -32,14 +32,20 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
+#: where a run writes: pointed at a fresh folder by :func:`fresh_home`
+RUN_ENV = ("D2T2_HOME", "MINARI_DATASETS_PATH", "MLFLOW_TRACKING_URI", "D2T2_OFFLINE")
+
+
 @contextmanager
 def fresh_home():
+    """The stage cache, datasets and MLflow store in a new temporary folder, for one block."""
     with tempfile.TemporaryDirectory(prefix="d2t2-profile-") as tmp:
         root = Path(tmp)
-        saved = {k: os.environ.get(k) for k in ("D2T2_HOME", "MINARI_DATASETS_PATH")}
+        saved = {k: os.environ.get(k) for k in RUN_ENV}
         os.environ["D2T2_HOME"] = str(root / "home")
         os.environ["MINARI_DATASETS_PATH"] = str(root / "minari")
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{root / 'mlflow.db'}"
+        os.environ["D2T2_OFFLINE"] = "1"
         try:
             yield root
         finally:
@@ -143,13 +149,13 @@ def timed_run(experiment: str, overrides: dict) -> dict:
         - model.seconds
         - loading.seconds,
     }
-    steps = {name: stage.metrics for name, stage in result.stages.items()}
+    stage_metrics = {name: stage.metrics for name, stage in result.stages.items()}
     metrics = result.evaluation.metrics if result.evaluation else {}
     return {
         "total_s": total,
         "parts_s": parts,
         "fit_split_s": fit_split,
-        "stage_metrics": steps,
+        "stage_metrics": stage_metrics,
         "metrics": dict(metrics),
     }
 
@@ -191,7 +197,7 @@ def model_work_timers():
     from d2t2.stages import STAGES
 
     model, loading = NestedTimer(), NestedTimer()
-    for stage_cls in {cls for cls in STAGES.values()}:
+    for stage_cls in set(STAGES.values()):
         model.wrap(stage_cls, "training_step")
     model.wrap(torch.Tensor, "backward")
     for optimiser in (torch.optim.AdamW, torch.optim.Adam):

@@ -3,19 +3,20 @@ an install check pays; docs/benchmarks.md, "Threads and per-run overhead").
 
     python benchmarks/smoke_time.py EXPERIMENT [--repeats 2]
 
-The MLflow store is migrated and the imports warmed by one ``gambling-bc`` smoke run first;
-then each repeat deletes the stage cache and the datasets and runs EXPERIMENT again. To time
+In a fresh folder (``profile_run.fresh_home``), the MLflow store is migrated and the imports
+warmed by one ``gambling-bc`` smoke run first; then each repeat deletes the stage cache and the
+datasets and runs EXPERIMENT again. To time
 another checkout, put its ``src`` first: ``PYTHONPATH=/path/to/checkout/src python ...``.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
+
+from profile_run import fresh_home
 
 
 def main() -> None:
@@ -23,32 +24,23 @@ def main() -> None:
     parser.add_argument("experiment")
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
-    root = Path(tempfile.mkdtemp(prefix="d2t2-smoke-time-"))
-    os.environ.update(
-        D2T2_HOME=str(root / "home"),
-        MINARI_DATASETS_PATH=str(root / "minari"),
-        MLFLOW_TRACKING_URI=f"sqlite:///{root / 'mlflow.db'}",
-        D2T2_OFFLINE="1",
-    )
     import torch
 
     import d2t2
     from d2t2.pipeline import run_pipeline
 
     torch.set_num_threads(1)
-    run_pipeline("gambling-bc", smoke=True, progress=False)
     times = []
-    for _ in range(args.repeats):
-        shutil.rmtree(root / "home")
-        shutil.rmtree(root / "minari")
-        start = time.perf_counter()
-        run_pipeline(args.experiment, smoke=True, progress=False)
-        times.append(time.perf_counter() - start)
-    shutil.rmtree(root)
-    print(
-        f"{args.experiment} ({Path(d2t2.__file__).parent}): "
-        + ", ".join(f"{t:.1f} s" for t in times)
-    )
+    with fresh_home() as root:
+        run_pipeline("gambling-bc", smoke=True, progress=False)
+        for _ in range(args.repeats):
+            shutil.rmtree(root / "home")
+            shutil.rmtree(root / "minari")
+            start = time.perf_counter()
+            run_pipeline(args.experiment, smoke=True, progress=False)
+            times.append(time.perf_counter() - start)
+    where = Path(d2t2.__file__).parent
+    print(f"{args.experiment} ({where}): " + ", ".join(f"{t:.1f} s" for t in times))
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ def _stage_logger_class():
         server gone mid-fit stops the fit within MLflow's bounded retries). No plot of its own:
         MLflow charts a stage run's metric histories, and the pipeline run's
         ``plots/training.png`` draws every stage's losses (a figure per stage cost a smoke run
-        ~1 s each, more than its training; docs/benchmarks.md, "Per-run overhead")."""
+        more than its training; docs/benchmarks.md, "Per-run overhead")."""
 
         def __init__(self, tracking_session: Session, run_id: str, what: str) -> None:
             super().__init__(tracking_uri=tracking_session.uri, run_id=run_id)
@@ -139,8 +139,8 @@ def _log_curves(client, run_id: str, sources: Mapping[str, str], artifact: str, 
         return
     cols = min(2, len(panels))
     rows = -(-len(panels) // cols)
-    # A fixed layout and one panel per stage: matplotlib's constrained layout and its text
-    # measuring cost ~0.2 s a panel, more than a smoke stage's training (docs/benchmarks.md).
+    # A fixed layout and one panel per stage: matplotlib's constrained layout and per-panel
+    # text cost a smoke run more than its training (benchmarks/smoke_time.py).
     figure = Figure(figsize=(6 * cols, 3.2 * rows))
     inch = 1 / (3.2 * rows)  # of the figure's height: margins for the titles and step labels
     figure.subplots_adjust(
@@ -152,7 +152,7 @@ def _log_curves(client, run_id: str, sources: Mapping[str, str], artifact: str, 
             axes.plot([s for s, _ in points], [v for _, v in points], label=key, linewidth=1)
         if all(v > 0 for _, points in lines for _, v in points):
             axes.set_yscale("log")  # losses of one stage differ by orders of magnitude
-        axes.set_title(title or "metrics", fontsize=9)
+        axes.set_title(title, fontsize=9)
         axes.set_xlabel("step", fontsize=8)
         axes.tick_params(labelsize=7)
         axes.legend(fontsize=6, loc="upper right")
