@@ -36,7 +36,10 @@ def use_trained_cache(monkeypatch, trained, uri: str | None = None) -> None:
 
 
 def client_for(uri: str) -> MlflowClient:
+    # both global URIs: an earlier test's tracking session may have set them (set_*_uri wins
+    # over MLFLOW_TRACKING_URI), and `models:/` URIs resolve through the registry one
     mlflow.set_tracking_uri(uri)
+    mlflow.set_registry_uri(uri)
     return MlflowClient(uri, uri)
 
 
@@ -127,6 +130,7 @@ def test_pyfunc_predicts_one_action_per_history_as_the_policy_does(trained_pipel
     expected = bundle.modules["policy"].predict_action(tensors).numpy()
     np.testing.assert_allclose(ours, expected, rtol=1e-5, atol=1e-6)
 
+    client_for(trained_pipeline.env["MLFLOW_TRACKING_URI"])
     model = mlflow.pyfunc.load_model("models:/tailgate-d2t2/1")
     rows = [
         {

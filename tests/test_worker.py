@@ -41,6 +41,7 @@ def register(trained_pipeline) -> tracking.RegisteredVersion:
 def client() -> MlflowClient:
     uri = tracking.tracking_uri()
     mlflow.set_tracking_uri(uri)
+    mlflow.set_registry_uri(uri)  # an earlier test's session may have set another one
     return MlflowClient(uri, uri)
 
 
