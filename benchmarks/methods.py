@@ -83,6 +83,10 @@ BENCH = {
 #: back along the safe path (benchmarks/diagnostics/value_check.py; docs/results.md)
 FROZENLAKE_VALUE = {"stages.value.trainer.max_steps": 5000}
 
+#: Tailgate's critic likewise: at 2000 updates IQL's actor crashes in ~50% of the d_mark-30
+#: episodes, at 10000 in 0-9% (seeds 0-1; docs/results.md, Tailgate)
+TAILGATE_VALUE = {"stages.value.trainer.max_steps": 10000}
+
 TASKS = {
     "frozenlake": {
         "experiment": "frozenlake",
@@ -139,7 +143,7 @@ TASKS = {
         "key": "data.recipe_params.d_mark",
         "title": "d_mark (m)",
         "conditions": ["30", "40", "50"],
-        "extra": lambda c: {},
+        "extra": lambda c: {**TAILGATE_VALUE},
         "episodes": 100,
         "num_envs": 10,
         "metrics": ("return_mean", "crash_rate"),
@@ -192,8 +196,11 @@ def backfill_recipe(row: dict, home: Path) -> dict:
         return {}
 
 
-def run_combo(task: str, condition: str, seed: int, methods: list[str], home: str) -> dict:
-    """All methods on the dataset of (condition, seed); one JSON file."""
+def run_combo(
+    task: str, condition: str, seed: int, methods: list[str], home: str, overrides: dict
+) -> dict:
+    """All methods on the dataset of (condition, seed); one JSON file. ``overrides`` (``--set``)
+    apply to every method after the bench budget."""
     os.environ["D2T2_HOME"] = home
     os.environ.setdefault("MINARI_DATASETS_PATH", str(Path(home) / "minari"))
     os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{Path(home) / 'mlflow.db'}")
@@ -214,6 +221,7 @@ def run_combo(task: str, condition: str, seed: int, methods: list[str], home: st
         **spec["extra"](condition),
         "seed": seed,
         "data.seed": seed,
+        **overrides,
     }
     out: dict = {"task": task, "condition": condition, "seed": seed, "budget": base}
     out["methods"] = {}
@@ -296,11 +304,25 @@ def gambling_decisions(traces, state: str, steps: int = 3) -> dict:
     }
 
 
+def parse_sets(pairs: list[str]) -> dict:
+    """``--set key=value`` pairs; values are parsed as YAML (numbers, booleans, lists)."""
+    import yaml
+
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            sys.exit(f"--set {pair!r}: expected KEY=VALUE, e.g. stages.value.params.expectile=0.5")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
 def cmd_run(args) -> None:
     spec = TASKS[args.task]
     conditions = args.conditions.split(",") if args.conditions else spec["conditions"]
     seeds = [int(s) for s in args.seeds.split(",")]
     methods = args.methods.split(",") if args.methods else list(METHODS)
+    overrides = parse_sets(args.set)
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         sys.exit(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
@@ -314,7 +336,9 @@ def cmd_run(args) -> None:
     started = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
         futures = {
-            pool.submit(run_combo, args.task, c, s, methods, str(Path(args.home).resolve())): (c, s)
+            pool.submit(
+                run_combo, args.task, c, s, methods, str(Path(args.home).resolve()), overrides
+            ): (c, s)
             for c, s in todo
         }
         for i, future in enumerate(as_completed(futures), 1):
@@ -490,6 +514,14 @@ def main() -> None:
     run.add_argument("--workers", type=int, default=2)
     run.add_argument("--home", default="/tmp/d2t2-bench", help="stage cache, datasets, MLflow")
     run.add_argument("--fresh", action="store_true", help="rerun finished combinations too")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an override for every method after the bench budget (repeatable; for screening "
+        "a variant, with D2T2_BENCH_RESULTS pointing elsewhere)",
+    )
     report = sub.add_parser("report", help="tables, plot and JSON from the results")
     report.add_argument("task", choices=sorted(TASKS))
     report.add_argument("--home", default="/tmp/d2t2-bench", help="where `run` made the datasets")
