@@ -75,6 +75,11 @@ CASES = {
     "policy-latent": (lambda: _policy("latent"), True, {"guidance": LATENT}),
     "policy-none": (lambda: _policy("none"), True, {}),
     "policy-guidance-mse": (lambda: _policy("guidance", discrete=False), False, {"guidance": OBS}),
+    "policy-guidance-advantage": (
+        lambda: _policy("guidance", discrete=False, weighting="advantage"),
+        False,
+        {"guidance": OBS, "q_value": 0, "value": 0},
+    ),
     "policy-rtg-gaussian": (
         lambda: _policy("rtg", discrete=False, action_loss="gaussian"),
         False,

@@ -7,9 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+from d2t2.config import load_experiment
+from d2t2.errors import ConfigError
 from d2t2.evaluation.policies import SteeringActor
+from d2t2.stages import PolicyStage
 from d2t2.stages.guidance import build_codebook
 from d2t2.stages.value import ValueStage, corl_reward_scale
+from tests.batches import random_trajectories, window_batch
 
 
 def test_codebook_is_the_distinct_targets_when_few_else_kmeans():
@@ -162,3 +166,41 @@ def test_the_policy_proposes_and_the_critic_picks_among_plausible_actions():
     guidance = _Guidance([0.97, 0.02, 0.01], action_min_prob=0.3)
     action, _ = _act(guidance, q=[0.0, 1.0, 5.0])
     assert action == [0, 0]  # only the greedy action is plausible enough
+
+
+def _policy_losses(advantages, stats, **weighting):
+    """The plain and the advantage-weighted policy's loss at every real step of the same window
+    batch, with the same weights; ``advantages`` (a constant) is Q - V at every step."""
+    store = random_trajectories(False, 3, 2, label_dims={"guidance": 3, "q_value": 0, "value": 0})
+    store.labels["q_value"][:] = advantages
+    store.labels["value"][:] = 0.0
+    batch = window_batch(store, 3)
+    kw = dict(conditioning="guidance", context_length=3, n_embd=8, n_layer=1, n_head=1)
+    torch.manual_seed(0)
+    plain = PolicyStage(3, 2, False, **kw).eval()
+    weighted = PolicyStage(3, 2, False, weighting="advantage", **weighting, **kw).eval()
+    weighted.load_state_dict(plain.state_dict(), strict=False)
+    weighted.adv_stats.copy_(torch.tensor(stats))
+    assert set(weighted.reads) == {"guidance", "q_value", "value"}
+    real = batch["mask"]
+    return plain.step_losses(batch)[0][real], weighted.step_losses(batch)[0][real]
+
+
+def test_advantage_weighted_policy_weights_each_step_by_its_standardised_advantage():
+    # A at the data's mean: weight exp(0) = 1, the plain loss
+    plain, weighted = _policy_losses(0.5, [0.5, 1.0])
+    torch.testing.assert_close(weighted, plain)
+    # one standard deviation above it: exp(beta)
+    plain, weighted = _policy_losses(1.5, [0.5, 1.0], adv_beta=2.0)
+    torch.testing.assert_close(weighted, plain * np.exp(2.0))
+    # far above: clipped at adv_max
+    plain, weighted = _policy_losses(50.0, [0.5, 1.0], adv_max=7.0)
+    torch.testing.assert_close(weighted, plain * 7.0)
+
+
+def test_tailgate_steering_weights_its_policy_and_a_method_without_a_critic_cannot():
+    for method in ("d2t2-steer-n", "d2t2-steer"):
+        cfg = load_experiment(f"tailgate-{method}")
+        assert cfg.method == method and cfg.stages["policy"].params["weighting"] == "advantage"
+    with pytest.raises(ConfigError, match="weighting=advantage reads the value stage"):
+        load_experiment("tailgate-bc", {"stages.policy.params.weighting": "advantage"})

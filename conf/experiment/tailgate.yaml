@@ -11,6 +11,11 @@ data: tailgate
 stages:
   value:
     config: value
+    trainer:
+      # issue 16: at 2000 IQL updates the critic has not yet carried the crash penalty back to
+      # the headway chosen 10-20 steps earlier (its actor crashes in ~50% of the d_mark-30
+      # episodes, 0-9% at 10000; docs/results.md, Tailgate)
+      max_steps: 10000
   guidance:
     config: guidance
   latent:

@@ -392,6 +392,14 @@ def _check_method_needs(cfg: ExperimentConfig, where: str) -> None:
                     f"{where}: method {cfg.method!r} needs stages.{stage_name}.params.{key}="
                     f"{value} (got {got!r}); run TASK-{cfg.method} or set it"
                 )
+    if "value" not in method.stages:
+        for stage_name in method.stages:
+            if cfg.stages[stage_name].params.get("weighting") == "advantage":
+                raise ConfigError(
+                    f"{where}: stages.{stage_name}.params.weighting=advantage reads the value "
+                    f"stage's Q and V, which method {cfg.method!r} does not train; drop it or "
+                    "use a method with a value stage (e.g. d2t2-steer-n)"
+                )
 
 
 # --- stage params against the stage registry -------------------------------------------------

@@ -119,6 +119,26 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+#: the value stage's label columns an advantage weighting reads
+ADVANTAGE_COLUMNS = ("q_value", "value")
+
+
+def advantage_stats(labels: Mapping[str, np.ndarray], steps: np.ndarray) -> torch.Tensor:
+    """[mean, std] of A_t = Q(s_t, a_t) - V(s_t) (the value stage's ``q_value`` and ``value``
+    labels) over the training ``steps``: the standardisation of :func:`advantage_weights`."""
+    adv = labels["q_value"][steps] - labels["value"][steps]
+    return torch.tensor([float(adv.mean()), float(adv.std()) + 1e-8])
+
+
+def advantage_weights(batch, stats: torch.Tensor, beta: float, clip: float) -> torch.Tensor:
+    """Per-step loss weights ``min(exp(beta * A), clip)`` (B, K), A standardised by ``stats``
+    (:func:`advantage_stats`): AWR's and HIQL's advantage weighting, also what IQL's actor uses
+    (its A unstandardised)."""
+    mean, std = stats
+    adv = (batch["q_value"] - batch["value"] - mean) / std
+    return torch.exp(beta * adv).clamp(max=clip)
+
+
 def adamw_with_warmup(
     module: torch.nn.Module, lr: float, weight_decay: float, warmup_steps: int
 ) -> dict:

@@ -39,7 +39,15 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from d2t2.nn import KVCache
-from d2t2.stages.common import PARAM_CHOICES, TransformerStage, last_real, masked_mean
+from d2t2.stages.common import (
+    ADVANTAGE_COLUMNS,
+    PARAM_CHOICES,
+    TransformerStage,
+    advantage_stats,
+    advantage_weights,
+    last_real,
+    masked_mean,
+)
 
 HEADS, WEIGHTINGS, SELECTS = (PARAM_CHOICES[k] for k in ("head", "weighting", "select"))
 #: rows of the targets k-means reads (a uniform subsample beyond this)
@@ -146,8 +154,7 @@ class GuidanceStage(TransformerStage):
             targets = torch.from_numpy(store.labels[self.hparams.target_column][steps])
             self.set_codebook(self.normalize_observations(targets.float()).numpy())
         if self.hparams.weighting == "advantage":
-            adv = store.labels["q_value"][steps] - store.labels["value"][steps]
-            self.adv_stats.copy_(torch.tensor([float(adv.mean()), float(adv.std()) + 1e-8]))
+            self.adv_stats.copy_(advantage_stats(store.labels, steps))
         self.setup_done.fill_(True)
 
     @torch.no_grad()
@@ -189,9 +196,7 @@ class GuidanceStage(TransformerStage):
     def _weights(self, batch) -> torch.Tensor | None:
         if self.hparams.weighting != "advantage":
             return None
-        mean, std = self.adv_stats
-        adv = (batch["q_value"] - batch["value"] - mean) / std
-        return torch.exp(self.hparams.adv_beta * adv).clamp(max=self.hparams.adv_max)
+        return advantage_weights(batch, self.adv_stats, self.hparams.adv_beta, self.hparams.adv_max)
 
     def _loss(self, batch) -> torch.Tensor:
         out = self(batch["observations"], batch["timesteps"], batch["mask"])
@@ -241,7 +246,7 @@ class GuidanceStage(TransformerStage):
 
     @property
     def reads(self) -> tuple[str, ...]:
-        advantage = ("q_value", "value") if self.hparams.weighting == "advantage" else ()
+        advantage = ADVANTAGE_COLUMNS if self.hparams.weighting == "advantage" else ()
         return (self.hparams.target_column, *advantage)
 
     def derive_labels(

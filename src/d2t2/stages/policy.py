@@ -15,7 +15,10 @@ conditioning  token content (default column)               method
 Training maximises the likelihood of the dataset actions at every real step (Algorithm 2,
 line 4): cross-entropy for discrete actions; for continuous ones squared error of the tanh mean
 (``action_loss="mse"``, DT's choice) or the Gaussian negative log-likelihood
-(``action_loss="gaussian"``, a state-dependent diagonal std).
+(``action_loss="gaussian"``, a state-dependent diagonal std). ``weighting="advantage"`` (ours,
+docs/methods.md) weights each step's loss by ``min(exp(adv_beta * A), adv_max)``, A = Q(s_t, a_t)
+- V(s_t) from the value stage standardised over the training data: HIQL's advantage-weighted
+low-level policy, here conditioned on the step's steering code.
 
 Evaluation. :meth:`predict_action` recomputes a window batch (DT's exact semantics);
 :meth:`new_cache` / :meth:`observe` / :meth:`append_action` run one step at a time on the KV
@@ -36,7 +39,16 @@ from torchmetrics import MeanMetric, MeanSquaredError
 from torchmetrics.classification import MulticlassAccuracy
 
 from d2t2.nn import KVCache
-from d2t2.stages.common import DataFacts, TransformerStage, last_real, masked_mean
+from d2t2.stages.common import (
+    ADVANTAGE_COLUMNS,
+    PARAM_CHOICES,
+    DataFacts,
+    TransformerStage,
+    advantage_stats,
+    advantage_weights,
+    last_real,
+    masked_mean,
+)
 
 CONDITIONINGS = ("rtg", "value", "guidance", "latent", "none")
 DEFAULT_COLUMNS = {
@@ -77,6 +89,9 @@ class PolicyStage(TransformerStage):
         dropout: float = 0.1,
         max_timestep: int = 1000,
         action_loss: str = "mse",
+        weighting: str = "none",
+        adv_beta: float = 1.0,
+        adv_max: float = 100.0,
         lr: float = 1e-4,
         weight_decay: float = 1e-4,
         warmup_steps: int = 1000,
@@ -90,6 +105,10 @@ class PolicyStage(TransformerStage):
             raise ValueError(f"conditioning must be one of {CONDITIONINGS}, got {conditioning!r}")
         if action_loss not in ACTION_LOSSES:
             raise ValueError(f"action_loss must be one of {ACTION_LOSSES}, got {action_loss!r}")
+        if weighting not in PARAM_CHOICES["weighting"]:
+            raise ValueError(
+                f"weighting must be one of {PARAM_CHOICES['weighting']}, got {weighting!r}"
+            )
         if conditioning == "latent" and cond_dim is None:
             raise ValueError("conditioning='latent' needs cond_dim (the VAE's latent_dim)")
         if cond_dim is None:
@@ -110,6 +129,9 @@ class PolicyStage(TransformerStage):
             if not discrete_actions and action_loss == "gaussian"
             else None
         )
+        if weighting == "advantage":
+            # [mean, std] of the training data's advantages, fixed in setup() (std 0: not yet)
+            self.register_buffer("adv_stats", torch.zeros(2))
         self.error_name = "action_accuracy" if discrete_actions else "action_mse"
         metrics = {f"{s}_loss": MeanMetric() for s in ("train", "val")}
         for s in ("train", "val"):
@@ -137,7 +159,14 @@ class PolicyStage(TransformerStage):
 
     @property
     def reads(self) -> tuple[str, ...]:
-        return () if self.column is None else (self.column,)
+        advantage = ADVANTAGE_COLUMNS if self.hparams.weighting == "advantage" else ()
+        return (() if self.column is None else (self.column,)) + advantage
+
+    def setup(self, stage: str) -> None:
+        super().setup(stage)
+        if self.hparams.weighting == "advantage" and float(self.adv_stats[1]) == 0.0:
+            dm = self.trainer.datamodule
+            self.adv_stats.copy_(advantage_stats(dm.trajectories.labels, dm.train_steps))
 
     # --- inputs --------------------------------------------------------------------------
 
@@ -179,9 +208,11 @@ class PolicyStage(TransformerStage):
     def _action(self, out: torch.Tensor) -> torch.Tensor:
         return out.argmax(-1) if self.discrete else out
 
-    def _loss(self, batch, split: str) -> torch.Tensor:
+    def step_losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each step's action loss (B, K), advantage-weighted when ``weighting="advantage"``,
+        and the head's output (logits or tanh mean)."""
         out, log_std = self(batch)
-        actions, mask = batch["actions"], batch["mask"]
+        actions = batch["actions"]
         if self.discrete:
             per_step = F.cross_entropy(out.transpose(1, 2), actions, reduction="none")  # (B, K)
         else:
@@ -191,10 +222,20 @@ class PolicyStage(TransformerStage):
             else:
                 nll = -torch.distributions.Normal(out, log_std.exp()).log_prob(actions)
                 per_step = nll.sum(-1)
+        if self.hparams.weighting == "advantage":
+            per_step = per_step * advantage_weights(
+                batch, self.adv_stats, self.hparams.adv_beta, self.hparams.adv_max
+            )
+        return per_step, out
+
+    def _loss(self, batch, split: str) -> torch.Tensor:
+        per_step, out = self.step_losses(batch)
+        mask = batch["mask"]
         loss = masked_mean(per_step, mask)
         if split == "train":
             self.check_finite(loss)
         self.log_metric(split, "loss", loss, prog_bar=True)
+        actions = batch["actions"] if self.discrete else batch["actions"].reshape(out.shape)
         self.log_metric(split, self.error_name, self._action(out)[mask], actions[mask])
         return loss
 
