@@ -202,5 +202,8 @@ def test_tailgate_steering_weights_its_policy_and_a_method_without_a_critic_cann
     for method in ("d2t2-steer-n", "d2t2-steer"):
         cfg = load_experiment(f"tailgate-{method}")
         assert cfg.method == method and cfg.stages["policy"].params["weighting"] == "advantage"
+        # ours reads a one-step critic; IQL on the same task keeps its own expectile
+        assert cfg.stages["value"].params["expectile"] == 0.5
+    assert load_experiment("tailgate-iql").stages["value"].params["expectile"] == 0.7
     with pytest.raises(ConfigError, match="weighting=advantage reads the value stage"):
         load_experiment("tailgate-bc", {"stages.policy.params.weighting": "advantage"})
