@@ -1,11 +1,14 @@
-"""Why IQL crashes on Tailgate (docs/results.md, 2): its expectile, or its Markov actor?
+"""Is Tailgate's critic right about crashes? (docs/results.md, Tailgate; docs/methods.md)
 
-    python benchmarks/diagnostics/tailgate_iql.py [D_MARK] [SEED] [EXPECTILES]
+    python benchmarks/diagnostics/tailgate_iql.py [D_MARK] [SEED] [EXPECTILES] [key=value ...]
 
-With the bench budget of ``benchmarks/methods.py`` (cache under $D2T2_HOME, default
-/tmp/d2t2-bench), trains / loads IQL for each expectile (default 0.7,0.5), prints its return and
-crash rate on the evaluation episodes of ``methods.py``, and the correlation of its actor's
-actions with the dataset's on the dataset's states.
+With the bench budget of ``benchmarks/methods.py`` and Tailgate's critic budget there (cache
+under $D2T2_HOME, default /tmp/d2t2-bench), trains / loads IQL for each expectile (default
+0.7,0.5) and prints, on the evaluation episodes of ``methods.py``: the IQL actor's return and
+crash rate; the same for the greedy policy of the learned Q over a 21-point grid of [-1, 1]
+(what a critic that picked continuous actions itself would do); the median spread of Q over
+that grid on the dataset's states; and the correlation of the actor's actions with the data's.
+Extra ``key=value`` are pipeline overrides (e.g. ``stages.value.trainer.max_steps=2000``).
 """
 
 import sys
@@ -19,21 +22,52 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from d2t2.data.sources import load_trajectories  # noqa: E402
+from d2t2.envs.tailgate import TailgateEnv  # noqa: E402
 from d2t2.evaluation import evaluate_bundle  # noqa: E402
 from d2t2.pipeline import run_pipeline  # noqa: E402
 
+GRID = torch.linspace(-1.0, 1.0, 21)
+
+
+def grid_q(stage, states: torch.Tensor) -> torch.Tensor:
+    """Q(s, a) (N, len(GRID)) of raw states over the action grid."""
+    with torch.no_grad():
+        return torch.stack(
+            [stage.q_value(states, torch.full((len(states), 1), float(a))) for a in GRID], 1
+        )
+
+
+def greedy_q_rollouts(stage, d_mark: float, seed: int, episodes: int = 100):
+    """(mean return, crash rate) of argmax_a Q(s, a) over GRID, one episode at a time."""
+    returns, crashes = [], 0
+    env = TailgateEnv(d_mark=d_mark)
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=10_000 + 1000 * seed + episode)
+        total, done = 0.0, False
+        while not done:
+            q = grid_q(stage, torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+            obs, reward, terminated, truncated, info = env.step(np.array([GRID[q.argmax()]]))
+            total, done = total + reward, terminated or truncated
+        crashes += info.get("outcome") == "crash"
+        returns.append(total)
+    return float(np.mean(returns)), crashes / episodes
+
 
 def main() -> None:
-    d_mark = sys.argv[1] if len(sys.argv) > 1 else "30"
-    seed = int(sys.argv[2]) if len(sys.argv) > 2 else 0
-    expectiles = (sys.argv[3] if len(sys.argv) > 3 else "0.7,0.5").split(",")
+    args = [a for a in sys.argv[1:] if "=" not in a]
+    user = dict(a.split("=", 1) for a in sys.argv[1:] if "=" in a)
+    d_mark = args[0] if args else "30"
+    seed = int(args[1]) if len(args) > 1 else 0
+    expectiles = (args[2] if len(args) > 2 else "0.7,0.5").split(",")
     for expectile in expectiles:
         overrides = {
             **methods.BENCH,
+            **methods.TASKS["tailgate"]["extra"](d_mark),
             "data.recipe_params.d_mark": d_mark,
             "seed": seed,
             "data.seed": seed,
             "stages.value.params.expectile": float(expectile),
+            **user,
         }
         result = run_pipeline(
             "tailgate-iql", overrides, progress=False, evaluate=False, register=False
@@ -41,15 +75,23 @@ def main() -> None:
         evaluation = evaluate_bundle(
             result.bundle_path, episodes=100, num_envs=10, seed=10_000 + 1000 * seed, progress=False
         )
+        stage = result.stages["value"].module
         store = load_trajectories(result.dataset_id)
         states = torch.as_tensor(store.observations, dtype=torch.float32)
         with torch.no_grad():
-            acted = result.stages["value"].module.act(states).numpy().reshape(-1)
+            acted = stage.act(states).numpy().reshape(-1)
         corr = np.corrcoef(acted, store.actions.reshape(-1))[0, 1]
+        rows = torch.randperm(len(states), generator=torch.Generator().manual_seed(0))[:2000]
+        q = grid_q(stage, states[rows])
+        spread = float((q.max(1).values - q.min(1).values).median())
+        greedy_return, greedy_crash = greedy_q_rollouts(stage, float(d_mark), seed)
         m = evaluation.metrics
         print(
-            f"d_mark {d_mark} seed {seed} expectile {expectile}: return {m['return_mean']:.3f} "
-            f"crash {m['crash_rate']:.2f}, actor-vs-data action correlation {corr:.3f}"
+            f"d_mark {d_mark} seed {seed} expectile {expectile} {user or ''}: IQL actor return "
+            f"{m['return_mean']:.3f} crash {m['crash_rate']:.2f}; argmax-Q over the grid return "
+            f"{greedy_return:.3f} crash {greedy_crash:.2f}; Q spread over a (median) {spread:.3f}; "
+            f"actor-vs-data action correlation {corr:.3f}",
+            flush=True,
         )
 
 
