@@ -20,7 +20,7 @@ from d2t2.envs import FROZENLAKE_ID, GAMBLING_ID, TAILGATE_ID
 from d2t2.envs.frozenlake import optimal_success_probability
 from d2t2.evaluation import evaluate_bundle, write_results
 from d2t2.evaluation.metrics import compute_metrics, frozenlake_optimum
-from d2t2.evaluation.policies import TransformerActor
+from d2t2.evaluation.policies import IQLActor, TransformerActor
 from d2t2.evaluation.rollout import (
     ActionAdapter,
     EpisodeRecord,
@@ -197,8 +197,11 @@ def _d2t2_modules(conditioning: str):
     context length than the policy's (the two share one history)."""
     if conditioning == "rtg":
         return {}, {}
-    if conditioning == "value":
-        value = ValueStage(3, 2, False, hidden_dim=8, n_hidden=1)
+    if conditioning in ("value", "value-previous"):
+        reads_previous = conditioning == "value-previous"
+        value = ValueStage(
+            3, 2, False, hidden_dim=8, n_hidden=1, previous_observation=reads_previous
+        )
         _spread_weights(value, 4)
         return {"conditioning_column": "q_value"}, {"value": value.eval()}
     guidance = GuidanceStage(
@@ -214,7 +217,7 @@ def _d2t2_modules(conditioning: str):
     return {"cond_dim": 2, "conditioning_column": "latent"}, modules
 
 
-@pytest.mark.parametrize("conditioning", ["rtg", "value", "guidance", "latent"])
+@pytest.mark.parametrize("conditioning", ["rtg", "value", "value-previous", "guidance", "latent"])
 def test_window_mode_equals_recomputing_the_last_k_steps_across_resets(conditioning):
     """Window mode (2-layer policy, 2-layer guidance model for D2T2) on three sub-envs,
     episodes of 2..9 steps with K = 3: every action (and G_t) equals the stage's window API over
@@ -222,6 +225,9 @@ def test_window_mode_equals_recomputing_the_last_k_steps_across_resets(condition
     does not."""
     target = 1.5
     kw, modules = _d2t2_modules(conditioning)
+    # "value-previous": VDT whose critic reads s_{t-1} too, fed as in the data
+    reads_previous = conditioning == "value-previous"
+    conditioning = "value" if reads_previous else conditioning
     policy = _policy(n_layer=2, conditioning=conditioning, **kw)
     records = _rollout(policy, 3, 9, target=target, mode="window", **modules)
     assert max(r.length for r in records) > 4  # both windows slid
@@ -231,7 +237,8 @@ def test_window_mode_equals_recomputing_the_last_k_steps_across_resets(condition
             [np.concatenate(([0.0], np.cumsum(r.rewards)[:-1])) for r in records]
         )
     elif conditioning == "value":
-        fed = modules["value"].value(torch.from_numpy(store.observations)).numpy()
+        previous = torch.from_numpy(store.previous_observations) if reads_previous else None
+        fed = modules["value"].value(torch.from_numpy(store.observations), None, previous).numpy()
     else:
         guidance = modules["guidance"].predict_guidance(_windows(store, 4)).numpy()
         recorded = np.concatenate([np.array(r.guidance) for r in records])
@@ -480,6 +487,33 @@ def test_cli_evaluate_json_and_bad_inputs(frozenlake_d2t2n, tmp_path, capsys):
         assert main(["evaluate", *extra, "--no-progress"]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("d2t2: error:") and "\n" not in err and "Traceback" not in err
+
+
+def test_iql_actor_reads_the_previous_observation_as_the_data_across_resets():
+    """An IQL actor whose value stage reads s_{t-1}: on three sub-envs with episodes of 2..9
+    steps, every action equals the stage's on the recorded states and
+    ``Trajectories.previous_observations`` (s_t itself at each episode's first step)."""
+    value = ValueStage(3, 2, False, hidden_dim=8, n_hidden=1, previous_observation=True)
+    _spread_weights(value, 4)
+    value.eval()
+    records = run_episodes(
+        make_vector_env(VaryingEnv, 3),
+        IQLActor(value),
+        ObservationAdapter(VaryingEnv.observation_space, None, 3),
+        ActionAdapter(VaryingEnv.action_space, False, 2),
+        episodes=9,
+        seed=3,
+    )
+    store = _store(records)
+    expected = value.act(
+        torch.from_numpy(store.observations), torch.from_numpy(store.previous_observations)
+    ).numpy()
+    markov = value.act(
+        torch.from_numpy(store.observations), torch.from_numpy(store.observations)
+    ).numpy()
+    actions = np.concatenate([np.array(r.actions) for r in records])
+    np.testing.assert_allclose(actions, expected, atol=1e-5, rtol=0)
+    assert np.abs(actions - markov).max() > 1e-3  # the previous observation mattered
 
 
 def test_iql_bundle_acts_with_its_actor(tmp_path):

@@ -62,6 +62,11 @@ CASES = {
         True,
         {},
     ),
+    "value-previous-observation": (
+        lambda: ValueStage(OBS, ACT, False, hidden_dim=16, previous_observation=True),
+        False,
+        {},
+    ),
     "guidance": (lambda: GuidanceStage(OBS, **TINY_TF), True, {"guidance_target": OBS}),
     "guidance-codebook": (
         lambda: GuidanceStage(OBS, head="codebook", n_codes=4, weighting="advantage", **TINY_TF),
@@ -114,10 +119,11 @@ def _outputs(stage, store) -> list[torch.Tensor]:
     stage.eval()
     if isinstance(stage, ValueStage):
         b = transition_batch(store)
+        previous = b["previous_observations"]
         return [
-            stage.value(b["observations"], b["timesteps"]),
-            stage.q_value(b["observations"], b["actions"], b["timesteps"]),
-            stage.act(b["observations"]),
+            stage.value(b["observations"], b["timesteps"], previous),
+            stage.q_value(b["observations"], b["actions"], b["timesteps"], previous),
+            stage.act(b["observations"], previous),
         ]
     if isinstance(stage, LatentStage):
         return [stage.encode(transition_batch(store)["guidance"])]
@@ -298,6 +304,77 @@ def test_iql_value_reaches_expectile_fixed_point():
     )
     np.testing.assert_allclose(np.mean(average.values, axis=0), expected, atol=0.03)
     assert (stage.act(torch.eye(n + 1)[:n]) == 1).all()  # the greedy IQL action is 'good'
+
+
+def _two_pasts():
+    """Two kinds of two-step episodes that meet in the same state: from s = 0 or s = 1 to
+    s = 0.5, where the step pays 1 after 0 and nothing after 1. Only the previous observation
+    tells the two apart at 0.5."""
+    obs, nxt, rew, starts = [], [], [], [0]
+    for first in [0.0, 1.0] * 32:
+        obs += [[first], [0.5]]
+        nxt += [[0.5], [2.0]]
+        rew += [0.0, 1.0 if first == 0.0 else 0.0]
+        starts.append(starts[-1] + 2)
+    return make_trajectories(
+        observations=np.array(obs),
+        next_observations=np.array(nxt),
+        actions=np.zeros(len(obs), dtype=np.int64),
+        rewards=np.array(rew),
+        episode_starts=np.array(starts),
+        n_actions=1,
+    )
+
+
+def test_previous_observations_restart_at_each_episode():
+    store = _two_pasts()
+    previous = store.previous_observations
+    np.testing.assert_array_equal(previous[0::2], store.observations[0::2])  # first steps
+    np.testing.assert_array_equal(previous[1::2], store.observations[0::2])  # s_{t-1}
+
+
+@pytest.mark.parametrize("reads_previous", [False, True])
+def test_value_stage_reading_the_previous_observation_tells_pasts_apart(reads_previous):
+    """At s = 0.5, V is 1 after s = 0 and 0 after s = 1: a Markov critic can only learn their
+    average, 0.5; one that reads s_{t-1} learns both (the Tailgate case, docs/methods.md)."""
+    store = _two_pasts()
+    torch.manual_seed(0)
+    stage = ValueStage(
+        1,
+        1,
+        True,
+        gamma=0.9,
+        expectile=0.5,
+        tau=0.1,
+        hidden_dim=32,
+        lr=3e-3,
+        max_updates=400,
+        previous_observation=reads_previous,
+    )
+    _trainer(max_epochs=100, limit_val_batches=0).fit(
+        stage, datamodule=datamodule(store, batch_size=128, batches=100, val_fraction=0.0)
+    )
+    labels = stage.compute_labels(store)["value"]
+    after_zero, after_one = labels[1::2][0::2], labels[1::2][1::2]
+    if reads_previous:
+        np.testing.assert_allclose(after_zero, 1.0, atol=0.1)
+        np.testing.assert_allclose(after_one, 0.0, atol=0.1)
+    else:
+        np.testing.assert_allclose(after_zero, after_one, atol=1e-5)
+        np.testing.assert_allclose(after_zero, 0.5, atol=0.1)
+
+
+def test_markov_value_stage_checkpoints_keep_their_keys():
+    """The flag's buffer exists only with the flag: bundles of Markov critics saved before it
+    still load."""
+    assert "change_std" not in ValueStage(OBS, ACT, False, hidden_dim=16).state_dict()
+    assert "change_std" in ValueStage(OBS, ACT, False, previous_observation=True).state_dict()
+
+
+def test_value_stage_that_reads_the_previous_observation_asks_for_it():
+    stage = ValueStage(OBS, ACT, False, hidden_dim=16, previous_observation=True)
+    with pytest.raises(ValueError, match="pass `previous`"):
+        stage.value(torch.zeros(2, OBS))
 
 
 # --- policy stage -------------------------------------------------------------------------

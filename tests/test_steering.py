@@ -129,7 +129,7 @@ class _Value:
     def __init__(self, q):
         self.q = torch.tensor(q)
 
-    def q_value(self, observations, actions, timesteps=None):
+    def q_value(self, observations, actions, timesteps=None, previous=None):
         return self.q[actions]
 
 

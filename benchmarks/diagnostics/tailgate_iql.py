@@ -29,11 +29,15 @@ from d2t2.pipeline import run_pipeline  # noqa: E402
 GRID = torch.linspace(-1.0, 1.0, 21)
 
 
-def grid_q(stage, states: torch.Tensor) -> torch.Tensor:
-    """Q(s, a) (N, len(GRID)) of raw states over the action grid."""
+def grid_q(stage, states: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+    """Q(s, a) (N, len(GRID)) of raw states (after the raw ``previous`` ones) over the grid."""
     with torch.no_grad():
         return torch.stack(
-            [stage.q_value(states, torch.full((len(states), 1), float(a))) for a in GRID], 1
+            [
+                stage.q_value(states, torch.full((len(states), 1), float(a)), None, previous)
+                for a in GRID
+            ],
+            1,
         )
 
 
@@ -43,9 +47,11 @@ def greedy_q_rollouts(stage, d_mark: float, seed: int, episodes: int = 100):
     env = TailgateEnv(d_mark=d_mark)
     for episode in range(episodes):
         obs, _ = env.reset(seed=10_000 + 1000 * seed + episode)
-        total, done = 0.0, False
+        previous, total, done = obs, 0.0, False
         while not done:
-            q = grid_q(stage, torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+            state = torch.as_tensor(np.stack([obs, previous]), dtype=torch.float32)
+            q = grid_q(stage, state[:1], state[1:])[0]
+            previous = obs
             obs, reward, terminated, truncated, info = env.step(np.array([GRID[q.argmax()]]))
             total, done = total + reward, terminated or truncated
         crashes += info.get("outcome") == "crash"
@@ -78,11 +84,12 @@ def main() -> None:
         stage = result.stages["value"].module
         store = load_trajectories(result.dataset_id)
         states = torch.as_tensor(store.observations, dtype=torch.float32)
+        previous = torch.as_tensor(store.previous_observations, dtype=torch.float32)
         with torch.no_grad():
-            acted = stage.act(states).numpy().reshape(-1)
+            acted = stage.act(states, previous).numpy().reshape(-1)
         corr = np.corrcoef(acted, store.actions.reshape(-1))[0, 1]
         rows = torch.randperm(len(states), generator=torch.Generator().manual_seed(0))[:2000]
-        q = grid_q(stage, states[rows])
+        q = grid_q(stage, states[rows], previous[rows])
         spread = float((q.max(1).values - q.min(1).values).median())
         greedy_return, greedy_crash = greedy_q_rollouts(stage, float(d_mark), seed)
         m = evaluation.metrics

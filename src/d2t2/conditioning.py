@@ -67,6 +67,8 @@ class Token:
         """How many steps of history (ending at the token's step) the token reads."""
         if self.kind in ("guidance", "latent"):
             return int(self.guidance.hparams.context_length)
+        if self.kind == "value" and getattr(self.value, "reads_previous", False):
+            return 2  # the critic reads s_{t-1} too (ValueStage previous_observation)
         return 1
 
     @property
@@ -84,7 +86,11 @@ class Token:
         if self.kind == "rtg":
             return window["returns_to_go"][:, -1].float()
         if self.kind == "value":
-            return self.value.value(window["observations"][:, -1], window["timesteps"][:, -1])
+            return self.value.value(
+                window["observations"][:, -1],
+                window["timesteps"][:, -1],
+                previous_of_last(window),
+            )
         return self.from_guidance(self.guidance.predict_guidance(window))
 
     @torch.no_grad()
@@ -93,6 +99,16 @@ class Token:
         if self.kind == "latent":
             return self.latent.encode(guidance)
         return guidance
+
+
+def previous_of_last(window: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
+    """s_{t-1} of each window's last step, s_t where that step is its episode's first (the
+    ``previous`` of a value stage with ``previous_observation``, as
+    ``Trajectories.previous_observations``); None for one-step windows, which do not hold it."""
+    obs, mask = window["observations"], window["mask"]
+    if obs.shape[1] < 2:
+        return None
+    return torch.where(mask[:, -2, None], obs[:, -2], obs[:, -1])
 
 
 def window_tensors(batch: Mapping[str, np.ndarray]) -> dict[str, torch.Tensor]:

@@ -102,6 +102,20 @@ class Trajectories:
         return self.episode_starts[1:] - 1
 
     @property
+    def previous_observations(self) -> np.ndarray:
+        """(N, obs_dim): s_{t-1} of every step, s_t itself at an episode's first step (what a
+        critic that reads the previous observation sees there; the evaluation actors agree)."""
+
+        def compute() -> np.ndarray:
+            previous = np.empty_like(self.observations)
+            previous[1:] = self.observations[:-1]
+            first = self.episode_starts[:-1]
+            previous[first] = self.observations[first]
+            return previous
+
+        return self._cached("previous_observations", compute)
+
+    @property
     def final_observations(self) -> np.ndarray:
         """(E, obs_dim): s_T of each episode (Minari's extra observation)."""
         return self.next_observations[self.episode_ends]

@@ -82,8 +82,8 @@ def gather_windows(
 def gather_transitions(
     trajectories: Trajectories, steps: np.ndarray, columns: tuple[str, ...] | None = None
 ) -> dict[str, np.ndarray]:
-    """(s, a, r, s', terminal, t, truncation) rows for the value stage, plus ``columns`` (label
-    columns, all by default); ``terminals`` excludes truncations."""
+    """(s, a, r, s', terminal, t, truncation, s_{t-1}) rows for the value stage, plus
+    ``columns`` (label columns, all by default); ``terminals`` excludes truncations."""
     steps = np.asarray(steps, dtype=np.int64)
     batch = {
         "observations": trajectories.observations[steps],
@@ -94,6 +94,8 @@ def gather_transitions(
         # a time-aware critic reads t and ends its horizon at a time-limit truncation
         "timesteps": trajectories.timesteps[steps],
         "truncations": trajectories.truncations[steps].astype(np.float32),
+        # a critic that reads the previous observation too (ValueStage previous_observation)
+        "previous_observations": trajectories.previous_observations[steps],
     }
     names = trajectories.labels.keys() if columns is None else columns
     for name in names:

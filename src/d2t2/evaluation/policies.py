@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from d2t2.conditioning import Token
+from d2t2.conditioning import Token, previous_of_last
 from d2t2.errors import ModelError
 from d2t2.evaluation.modes import EvaluationMode, resolve_mode
 from d2t2.methods import Method, get_method
@@ -120,14 +120,40 @@ class Actor:
         """The actions taken at ``timesteps`` and the rewards they earned."""
 
 
+class PreviousObservations:
+    """s_{t-1} of every row for a value stage with ``previous_observation`` where no
+    :class:`StepHistory` holds it (the IQL actor, cache mode): s_t itself at an episode's first
+    step, as ``Trajectories.previous_observations``."""
+
+    def __init__(self) -> None:
+        self.last: torch.Tensor | None = None
+        self.first: torch.Tensor | None = None
+
+    def begin(self, rows: torch.Tensor) -> None:
+        self.first = rows if self.first is None else self.first | rows
+
+    def __call__(self, observations: torch.Tensor) -> torch.Tensor:
+        """s_{t-1} of each row; remembers s_t for the next step."""
+        previous = observations if self.last is None else self.last
+        if self.first is not None:
+            previous = torch.where(self.first[:, None], observations, previous)
+        self.last, self.first = observations.clone(), None
+        return previous
+
+
 class IQLActor(Actor):
-    """The IQL baseline: the value stage's actor network, one state at a time (no context)."""
+    """The IQL baseline: the value stage's actor network, one state at a time (no context but
+    the previous observation, for a value stage that reads it)."""
 
     def __init__(self, value_module) -> None:
         self.value = value_module
+        self.previous = PreviousObservations()
+
+    def begin(self, rows: np.ndarray) -> None:
+        self.previous.begin(torch.from_numpy(np.asarray(rows, dtype=bool)))
 
     def act(self, observations: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        return self.value.act(observations)
+        return self.value.act(observations, self.previous(observations))
 
 
 class TransformerActor(Actor):
@@ -154,6 +180,7 @@ class TransformerActor(Actor):
         self.cache = self.guidance_cache = self.history = None
         if self.mode == "cache":
             self.cache = policy.new_cache()
+            self.previous = PreviousObservations()
             if self.guidance_model is not None:
                 self.guidance_cache = self.guidance_model.new_cache()
         else:
@@ -173,6 +200,7 @@ class TransformerActor(Actor):
             self.history.begin(mask)
         else:
             self.cache.reset_rows(mask)
+            self.previous.begin(mask)
             if self.guidance_cache is not None:
                 self.guidance_cache.reset_rows(mask)
         if self.rtg_target is not None:
@@ -180,14 +208,15 @@ class TransformerActor(Actor):
 
     def _cached_token(self, obs: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor | None:
         """The token in cache mode: g_zeta steps its own KV cache; the other kinds read the
-        current step alone (a one-step window)."""
+        current step (in a two-step window after s_{t-1}, for a critic that reads it)."""
         if self.kind in ("guidance", "latent"):
             self.guidance = self.guidance_model.observe(self.guidance_cache, obs, timesteps)
             return self.token.from_guidance(self.guidance)
         step = {
-            "observations": obs[:, None],
-            "timesteps": timesteps[:, None],
-            "returns_to_go": self.rtg[:, None],
+            "observations": torch.stack([self.previous(obs), obs], 1),
+            "timesteps": timesteps[:, None].repeat(1, 2),
+            "returns_to_go": self.rtg[:, None].repeat(1, 2),
+            "mask": torch.ones(len(obs), 2, dtype=torch.bool),
         }
         return self.token(step)
 
@@ -250,7 +279,8 @@ class SteeringActor(Actor):
         self.context_length = int(hp.context_length)
         self.history = StepHistory(
             num_envs,
-            max(self.context_length, int(guidance.hparams.context_length)),
+            # >= 2: a value stage with previous_observation reads s_{t-1} from the history
+            max(self.context_length, int(guidance.hparams.context_length), 2),
             hp.obs_dim,
             hp.discrete_actions,
             hp.action_dim,
@@ -288,6 +318,7 @@ class SteeringActor(Actor):
 
     def _by_q(self, probs, best_prob, observations, timesteps):
         B, C = probs.shape
+        previous = previous_of_last(self.history.window(2))
         candidate = (probs >= self.min_prob) & self.valid
         candidate[torch.arange(B), best_prob] = True
         rows, codes = candidate.nonzero(as_tuple=True)  # every (row, candidate) pair
@@ -295,11 +326,12 @@ class SteeringActor(Actor):
         column = window[self.history.column].clone()
         column[:, -1] = self.tokens[codes]
         window[self.history.column] = column
+        states = (observations[rows], timesteps[rows], previous[rows])
         if self.discrete and self.action_min_prob > 0:
-            actions, q = self._plausible_actions(window, observations[rows], timesteps[rows])
+            actions, q = self._plausible_actions(window, *states)
         else:
             actions = self.policy.predict_action(window)  # (M,) or (M, A)
-            q = self.value.q_value(observations[rows], actions, timesteps[rows])  # (M,)
+            q = self.value.q_value(states[0], actions, *states[1:])  # (M,)
         # ties (several codes that make the same action) go to the more probable code
         table = torch.full((B, C), float("-inf"))
         table[rows, codes] = q + 1e-6 * probs[rows, codes]
@@ -308,7 +340,7 @@ class SteeringActor(Actor):
         acts[rows, codes] = actions
         return choice, acts[torch.arange(B), choice]
 
-    def _plausible_actions(self, window, observations, timesteps):
+    def _plausible_actions(self, window, observations, timesteps, previous):
         """Per candidate, the best-Q action among those the guided policy gives probability
         >= ``action_min_prob`` (its greedy action always). Returns actions (M,), their Q (M,)."""
         probs = self.policy.action_probs(window)  # (M, n)
@@ -316,7 +348,7 @@ class SteeringActor(Actor):
         plausible[torch.arange(len(probs)), probs.argmax(-1)] = True
         q = torch.stack(
             [
-                self.value.q_value(observations, torch.full_like(timesteps, a), timesteps)
+                self.value.q_value(observations, torch.full_like(timesteps, a), timesteps, previous)
                 for a in range(probs.shape[1])
             ],
             -1,

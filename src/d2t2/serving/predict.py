@@ -172,7 +172,11 @@ def predict_actions(bundle: Bundle, histories: Sequence[History]) -> np.ndarray:
     actor = get_method(bundle.method).actor
     if actor == "iql":
         last = torch.from_numpy(np.stack([h.observations[-1] for h in histories]))
-        return bundle.modules["value"].act(last).numpy()
+        # s_{t-1} (s_t on an episode's first step), for a value stage that reads it
+        previous = torch.from_numpy(
+            np.stack([h.observations[-min(2, len(h.observations))] for h in histories])
+        )
+        return bundle.modules["value"].act(last, previous).numpy()
     if actor == "steering":
         return _steering_actions(bundle, histories)
     batch = policy_inputs(bundle, histories)

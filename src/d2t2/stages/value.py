@@ -32,6 +32,19 @@ equally valid sample at any other time, so every (s, a) the data covers informs 
 every t; without it the late times, which few episodes reach, are extrapolated. Not for tasks
 whose dynamics change with time.
 
+Previous observation (``previous_observation=True``). Where one observation does not say how
+the world moves, a Markov critic averages over what it cannot see: on Tailgate a lead that
+brakes and one that accelerates can sit at the same (position, speed), and the Markov critic,
+trained on both, values the tailgating actions by their average - its own actor then crashes in
+~20% of the d_mark-50 episodes, twice the data's rate (docs/methods.md, "A critic that sees the
+last step"). With the flag the critics and the actor also read the step's change
+``s_t - s_{t-1}`` (DQN stacks frames for the same reason), standardised over the training steps
+(``change_std``, set at fit), with s_{-1} = s_0 at an episode's first step: the lead's
+acceleration is in the input. (Stacking the raw s_{t-1} under the observations' own scale
+worked less well: on Tailgate a step moves a car by a tenth of a standard deviation.) Every
+caller passes ``previous`` (the transitions view carries ``previous_observations``; the
+evaluation actors keep the last observation).
+
 Update budget. The three losses have three optimisers under manual optimisation, and Lightning's
 ``global_step`` counts every optimiser step (Lightning issue #17958): ``Trainer(max_steps=N)``
 would stop after N/3 agent updates. This stage counts agent updates in its ``updates`` buffer
@@ -138,6 +151,7 @@ class ValueStage(StageModule):
         time_aware: bool = False,
         horizon: int | None = None,
         time_relabel: bool = False,
+        previous_observation: bool = False,
         obs_mean: Sequence[float] | None = None,
         obs_std: Sequence[float] | None = None,
     ) -> None:
@@ -150,18 +164,23 @@ class ValueStage(StageModule):
         self.automatic_optimization = False
         self.discrete = discrete_actions
         self.time_aware = bool(time_aware)
-        critic_in = obs_dim + (1 if time_aware else 0)
+        self.reads_previous = bool(previous_observation)
+        state_in = obs_dim * (2 if self.reads_previous else 1)
+        critic_in = state_in + (1 if time_aware else 0)
         self.v_net = MLP(critic_in, 1, hidden_dim, n_hidden)
         self.q_net = TwinQ(critic_in, action_dim, discrete_actions, hidden_dim, n_hidden)
         self.q_target = copy.deepcopy(self.q_net).requires_grad_(False)
         # Discrete: logits. Continuous: tanh mean (+ a state-independent log-std, as CORL).
-        self.actor = MLP(obs_dim, action_dim, hidden_dim, n_hidden)
+        self.actor = MLP(state_in, action_dim, hidden_dim, n_hidden)
         self.actor_log_std = (
             nn.Parameter(torch.zeros(action_dim))
             if not discrete_actions and actor == "gaussian"
             else None
         )
         self.register_buffer("updates", torch.tensor(0, dtype=torch.long))
+        if self.reads_previous:  # (only then: the checkpoints of Markov critics stay as they were)
+            # std of s_t - s_{t-1} over the training steps; 0 = not yet set
+            self.register_buffer("change_std", torch.zeros(obs_dim))
         self.metrics = nn.ModuleDict(
             {
                 f"{split}_{name}": MeanMetric()
@@ -169,6 +188,20 @@ class ValueStage(StageModule):
                 for name in ("v_loss", "q_loss", "actor_loss", "v_mean")
             }
         )
+
+    def setup(self, stage: str) -> None:
+        super().setup(stage)
+        if self.reads_previous and not bool((self.change_std > 0).any()):
+            dm = self.trainer.datamodule
+            if dm is None or not hasattr(dm, "train_steps"):
+                raise ValueError(
+                    "a value stage with previous_observation trains on a TrajectoryDataModule "
+                    "(it sets the change's scale from the training steps)"
+                )
+            store, steps = dm.trajectories, dm.train_steps
+            change = store.observations[steps] - store.previous_observations[steps]
+            std = change.astype(np.float64).std(axis=0)
+            self.change_std.copy_(torch.from_numpy(np.where(std < 1e-6, 1.0, std)))
 
     # --- what the pipeline reads ----------------------------------------------------------
 
@@ -193,21 +226,25 @@ class ValueStage(StageModule):
     @torch.no_grad()
     def compute_labels(self, store) -> dict[str, np.ndarray]:
         """V(s_t) and Q(s_t, a_t) at every step and V(s_T) of every episode's final state (a
-        time-aware critic reads t; s_T is at t = the episode's length)."""
+        time-aware critic reads t; s_T is at t = the episode's length, after s_{T-1})."""
         from d2t2.conditioning import in_batches as batched
 
         obs = torch.from_numpy(store.observations)
+        previous = torch.from_numpy(store.previous_observations)
         actions = torch.from_numpy(store.actions)
         steps = torch.from_numpy(store.timesteps)
         final = torch.from_numpy(np.ascontiguousarray(store.final_observations))
+        before_final = obs[store.episode_ends]
         final_steps = torch.from_numpy(store.episode_lengths.astype(np.int64))
         return {
-            "value": batched(lambda r: self.value(obs[r], steps[r]), store.num_steps),
+            "value": batched(lambda r: self.value(obs[r], steps[r], previous[r]), store.num_steps),
             "q_value": batched(
-                lambda r: self.q_value(obs[r], actions[r], steps[r]), store.num_steps
+                lambda r: self.q_value(obs[r], actions[r], steps[r], previous[r]),
+                store.num_steps,
             ),
             "final_value": batched(
-                lambda r: self.value(final[r], final_steps[r]), store.num_episodes
+                lambda r: self.value(final[r], final_steps[r], before_final[r]),
+                store.num_episodes,
             ),
         }
 
@@ -236,8 +273,18 @@ class ValueStage(StageModule):
 
     # --- networks ------------------------------------------------------------------------
 
+    def _state(self, observations: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
+        """The actor's input (and the critics' but for t): the normalised observation, and the
+        normalised previous one with ``previous_observation`` (module docstring)."""
+        obs_n = self.normalize_observations(observations)
+        if not self.reads_previous:
+            return obs_n
+        if previous is None:
+            raise ValueError("this value stage reads the previous observation too: pass `previous`")
+        return torch.cat([obs_n, self.normalize_observations(previous)], dim=-1)
+
     def _critic_input(self, obs_n: torch.Tensor, timesteps: torch.Tensor | None) -> torch.Tensor:
-        """The critics' input: the normalised observation, and t / H when time-aware."""
+        """The critics' input: the state of :meth:`_state`, and t / H when time-aware."""
         if not self.time_aware:
             return obs_n
         if timesteps is None:
@@ -265,10 +312,14 @@ class ValueStage(StageModule):
 
     @torch.no_grad()
     def value(
-        self, observations: torch.Tensor, timesteps: torch.Tensor | None = None
+        self,
+        observations: torch.Tensor,
+        timesteps: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """V(s[, t]) (B,) in reward units, from raw observations (B, obs_dim)."""
-        x = self._critic_input(self.normalize_observations(observations), timesteps)
+        """V(s[, t]) (B,) in reward units, from raw observations (B, obs_dim) (and the raw
+        previous ones, read with ``previous_observation`` only)."""
+        x = self._critic_input(self._state(observations, previous), timesteps)
         v = self._v(x) / self.hparams.reward_scale
         done = self._no_time_left(timesteps)
         return v if done is None else torch.where(done, torch.zeros_like(v), v)
@@ -279,17 +330,18 @@ class ValueStage(StageModule):
         observations: torch.Tensor,
         actions: torch.Tensor,
         timesteps: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """min_i Q_target_i(s, a[, t]) (B,) in reward units."""
-        x = self._critic_input(self.normalize_observations(observations), timesteps)
+        x = self._critic_input(self._state(observations, previous), timesteps)
         q = self.q_target(x, actions) / self.hparams.reward_scale
         done = self._no_time_left(timesteps)
         return q if done is None else torch.where(done, torch.zeros_like(q), q)
 
     @torch.no_grad()
-    def act(self, observations: torch.Tensor) -> torch.Tensor:
+    def act(self, observations: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
         """The IQL policy's greedy action: argmax of the logits, or the (tanh) mean."""
-        dist = self._actor_dist(self.normalize_observations(observations))
+        dist = self._actor_dist(self._state(observations, previous))
         if self.discrete:
             return dist.probs.argmax(-1)
         return dist if isinstance(dist, torch.Tensor) else dist.mean
@@ -298,8 +350,8 @@ class ValueStage(StageModule):
 
     def _unpack(self, batch):
         """(actor input, critic input, actions, scaled rewards, next critic input, done)."""
-        obs_n = self.normalize_observations(batch["observations"])
-        next_n = self.normalize_observations(batch["next_observations"])
+        obs_n = self._state(batch["observations"], batch.get("previous_observations"))
+        next_n = self._state(batch["next_observations"], batch["observations"])
         rewards = batch["rewards"] * self.hparams.reward_scale
         done = batch["terminals"].float()
         if not self.time_aware:
@@ -408,7 +460,9 @@ class ValueStage(StageModule):
 
     def predict_step(self, batch, batch_idx):
         """V(s_t) of a transition batch: the ``value`` label column."""
-        return self.value(batch["observations"], batch.get("timesteps"))
+        return self.value(
+            batch["observations"], batch.get("timesteps"), batch.get("previous_observations")
+        )
 
     def configure_optimizers(self):
         lr = self.hparams.lr
