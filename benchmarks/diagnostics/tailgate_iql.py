@@ -7,7 +7,10 @@ under $D2T2_HOME, default /tmp/d2t2-bench), trains / loads IQL for each expectil
 0.7,0.5) and prints, on the evaluation episodes of ``methods.py``: the IQL actor's return and
 crash rate; the same for the greedy policy of the learned Q over a 21-point grid of [-1, 1]
 (what a critic that picked continuous actions itself would do); the median spread of Q over
-that grid on the dataset's states; and the correlation of the actor's actions with the data's.
+that grid on the dataset's states; the correlation of the actor's actions with the data's; and
+where the policy's advantage weighting (``stages.policy.params.weighting=advantage``, adv_beta 1)
+would put its weight: the share of it on the steps of the data's crash episodes, against their
+share of the steps.
 Extra ``key=value`` are pipeline overrides (e.g. ``stages.value.trainer.max_steps=2000``).
 """
 
@@ -25,6 +28,7 @@ from d2t2.data.sources import load_trajectories  # noqa: E402
 from d2t2.envs.tailgate import TailgateEnv  # noqa: E402
 from d2t2.evaluation import evaluate_bundle  # noqa: E402
 from d2t2.pipeline import run_pipeline  # noqa: E402
+from d2t2.stages.common import advantage_stats, advantage_weights  # noqa: E402
 
 GRID = torch.linspace(-1.0, 1.0, 21)
 
@@ -92,12 +96,20 @@ def main() -> None:
         q = grid_q(stage, states[rows], previous[rows])
         spread = float((q.max(1).values - q.min(1).values).median())
         greedy_return, greedy_crash = greedy_q_rollouts(stage, float(d_mark), seed)
+        labels = stage.compute_labels(store)
+        stats = advantage_stats(labels, np.arange(store.num_steps))
+        weights = advantage_weights(
+            {k: torch.from_numpy(labels[k]) for k in ("q_value", "value")}, stats, 1.0, 100.0
+        ).numpy()
+        crashed = store.terminations[store.episode_ends][store.episode_index]
+        crash_weight = float(weights[crashed].sum() / weights.sum())
         m = evaluation.metrics
         print(
             f"d_mark {d_mark} seed {seed} expectile {expectile} {user or ''}: IQL actor return "
             f"{m['return_mean']:.3f} crash {m['crash_rate']:.2f}; argmax-Q over the grid return "
             f"{greedy_return:.3f} crash {greedy_crash:.2f}; Q spread over a (median) {spread:.3f}; "
-            f"actor-vs-data action correlation {corr:.3f}",
+            f"actor-vs-data action correlation {corr:.3f}; advantage weight on crash episodes "
+            f"{crash_weight:.3f} of the total for {crashed.mean():.3f} of the steps",
             flush=True,
         )
 

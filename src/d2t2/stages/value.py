@@ -34,15 +34,14 @@ whose dynamics change with time.
 
 Previous observation (``previous_observation=True``). Where one observation does not say how
 the world moves, a Markov critic averages over what it cannot see: on Tailgate a lead that
-brakes and one that accelerates can sit at the same (position, speed), and the Markov critic,
-trained on both, values the tailgating actions by their average - its own actor then crashes in
-~20% of the d_mark-50 episodes, twice the data's rate (docs/methods.md, "A critic that sees the
-last step"). With the flag the critics and the actor also read the step's change
-``s_t - s_{t-1}`` (DQN stacks frames for the same reason), standardised over the training steps
-(``change_std``, set at fit), with s_{-1} = s_0 at an episode's first step: the lead's
-acceleration is in the input. (Stacking the raw s_{t-1} under the observations' own scale
-worked less well: on Tailgate a step moves a car by a tenth of a standard deviation.) Every
-caller passes ``previous`` (the transitions view carries ``previous_observations``; the
+brakes and one that accelerates can sit at the same (position, speed), and with the Markov
+critic IQL's own actor crashed in 22-32% of the d_mark-50 episodes (seeds 2-3), two to three
+times the data's 9.6% (docs/methods.md, "A critic that sees the last step"). With the flag the
+critics and the actor also read the step's change ``s_t - s_{t-1}`` (DQN stacks frames for the
+same reason), with s_{-1} = s_0 at an episode's first step: the lead's acceleration is in the
+input. The change is standardised by its own std over the training steps (``change_std``, set
+at fit), not the observations': one Tailgate step moves a car by 3-5% of an observation's std.
+Every caller passes ``previous`` (the transitions view carries ``previous_observations``; the
 evaluation actors keep the last observation).
 
 Update budget. The three losses have three optimisers under manual optimisation, and Lightning's
