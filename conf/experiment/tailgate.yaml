@@ -11,6 +11,11 @@ data: tailgate
 stages:
   value:
     config: value
+    params:
+      # the critic reads (s_t, s_{t-1}): one observation cannot tell a braking lead from an
+      # accelerating one, and the Markov critic's own actor crashed twice as often as the data
+      # at d_mark 50 (docs/methods.md, "A critic that sees the last step")
+      previous_observation: true
     trainer:
       # issue 16: at 2000 IQL updates the critic has not yet carried the crash penalty back to
       # the headway chosen 10-20 steps earlier (its actor crashes in ~50% of the d_mark-30
