@@ -146,6 +146,23 @@ def test_evaluation_token_reproduces_its_column_on_replayed_episodes(method, hom
         assert record.training_column == record.evaluation_column
 
 
+def test_vdt_in_cache_mode_feeds_the_value_its_critic_gave_the_data(home):
+    """Tailgate's critic reads the last step too (previous_observation): stepped on KV caches,
+    where no window holds s_{t-1}, VDT's token must still be V(s_t) after s_{t-1} as in the
+    data (s_t itself at an episode's first step)."""
+    record = METHODS["vdt"]
+    result = _train("vdt", home)
+    bundle = load_bundle(result.bundle_path)
+    assert bundle.modules["value"].reads_previous
+    store = _store_with_labels(result)
+    episodes = np.arange(min(EPISODES, store.num_episodes))
+    rollout, _ = _replay_through_actor(bundle, store, episodes, record.token, "cache")
+    expected_column = _evaluation_column(record, store)
+    for e in episodes:
+        a, n = store.episode_starts[e], store.episode_lengths[e]
+        np.testing.assert_allclose(rollout[e], expected_column[a : a + n], rtol=1e-4, atol=1e-4)
+
+
 @pytest.mark.parametrize("method", [m for m, rec in METHODS.items() if rec.actor == "transformer"])
 def test_the_default_mode_acts_as_the_training_time_forward_on_replayed_episodes(method, home):
     """The actions the evaluation engine takes by default along dataset episodes are the
