@@ -19,7 +19,7 @@ from d2t2.evaluation.policies import make_actor
 from d2t2.methods import METHODS
 from d2t2.pipeline import run_pipeline
 from d2t2.serving.bundle import load_bundle
-from d2t2.serving.predict import History, policy_inputs
+from d2t2.serving.predict import History, policy_inputs, predict_actions
 
 TOKENED = [
     m
@@ -161,6 +161,28 @@ def test_vdt_in_cache_mode_feeds_the_value_its_critic_gave_the_data(home):
     for e in episodes:
         a, n = store.episode_starts[e], store.episode_lengths[e]
         np.testing.assert_allclose(rollout[e], expected_column[a : a + n], rtol=1e-4, atol=1e-4)
+
+
+def test_served_iql_actions_read_the_previous_observation_as_the_data(home):
+    """Serving IQL on Tailgate (a critic that reads s_{t-1}): the action for every prefix of an
+    episode is the actor's on the data's state after the data's previous one."""
+    result = _train("iql", home)
+    bundle = load_bundle(result.bundle_path)
+    value = bundle.modules["value"]
+    assert value.reads_previous
+    store = load_trajectories(result.dataset_id)
+    a, n = store.episode_starts[0], store.episode_lengths[0]
+    histories = [
+        History(
+            store.observations[a : a + t + 1], store.actions[a : a + t], store.rewards[a : a + t]
+        )
+        for t in range(n)
+    ]
+    expected = value.act(
+        torch.from_numpy(store.observations[a : a + n]),
+        torch.from_numpy(store.previous_observations[a : a + n]),
+    ).numpy()
+    np.testing.assert_allclose(predict_actions(bundle, histories), expected, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("method", [m for m, rec in METHODS.items() if rec.actor == "transformer"])
