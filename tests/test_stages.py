@@ -364,13 +364,6 @@ def test_value_stage_reading_the_previous_observation_tells_pasts_apart(reads_pr
         np.testing.assert_allclose(after_zero, 0.5, atol=0.1)
 
 
-def test_markov_value_stage_checkpoints_keep_their_keys():
-    """The flag's buffer exists only with the flag: bundles of Markov critics saved before it
-    still load."""
-    assert "change_std" not in ValueStage(OBS, ACT, False, hidden_dim=16).state_dict()
-    assert "change_std" in ValueStage(OBS, ACT, False, previous_observation=True).state_dict()
-
-
 def test_value_stage_that_reads_the_previous_observation_asks_for_it():
     stage = ValueStage(OBS, ACT, False, hidden_dim=16, previous_observation=True)
     with pytest.raises(ValueError, match="pass `previous`"):

@@ -3,7 +3,7 @@
 # the candidate codes, so the policy itself is trained as HIQL's low-level policy - each step's
 # loss weighted by exp(0.5 A_t), A_t = Q(s_t, a_t) - V(s_t) standardised - on its own code.
 # Its critic takes expectile 0.5 (IQL keeps the locomotion 0.7), the behaviour's own Q, and like
-# every Tailgate critic reads the last step's change (tailgate.yaml). 5 bench seeds: 0.669 / 0%
+# every Tailgate critic reads the previous observation (tailgate.yaml). 5 bench seeds: 0.669 / 0%
 # crashes at d_mark 30, 0.675 / 0% at 40 (BC 0.583 / 10.6%, 0.634 / 4.2%); at d_mark 50, this
 # task's default, still below BC (0.584 / 12% vs 0.607 / 7%; 0.598 / 8.8% unweighted) - open.
 extends: tailgate

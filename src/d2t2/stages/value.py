@@ -37,12 +37,11 @@ the world moves, a Markov critic averages over what it cannot see: on Tailgate a
 brakes and one that accelerates can sit at the same (position, speed), and with the Markov
 critic IQL's own actor crashed in 22-32% of the d_mark-50 episodes (seeds 2-3), two to three
 times the data's 9.6% (docs/methods.md, "A critic that sees the last step"). With the flag the
-critics and the actor also read the step's change ``s_t - s_{t-1}`` (DQN stacks frames for the
-same reason), with s_{-1} = s_0 at an episode's first step: the lead's acceleration is in the
-input. The change is standardised by its own std over the training steps (``change_std``, set
-at fit), not the observations': one Tailgate step moves a car by 3-5% of an observation's std.
-Every caller passes ``previous`` (the transitions view carries ``previous_observations``; the
-evaluation actors keep the last observation).
+critics and the actor read (s_t, s_{t-1}), both normalised by the observation statistics - two
+stacked frames, as DQN stacks them for the same reason - with s_{-1} = s_0 at an episode's
+first step: the lead's acceleration is in the input. Every caller passes ``previous`` (the
+transitions view carries ``previous_observations``; the evaluation actors keep the last
+observation).
 
 Update budget. The three losses have three optimisers under manual optimisation, and Lightning's
 ``global_step`` counts every optimiser step (Lightning issue #17958): ``Trainer(max_steps=N)``
@@ -177,9 +176,6 @@ class ValueStage(StageModule):
             else None
         )
         self.register_buffer("updates", torch.tensor(0, dtype=torch.long))
-        if self.reads_previous:  # (only then: the checkpoints of Markov critics stay as they were)
-            # std of s_t - s_{t-1} over the training steps; 0 = not yet set
-            self.register_buffer("change_std", torch.zeros(obs_dim))
         self.metrics = nn.ModuleDict(
             {
                 f"{split}_{name}": MeanMetric()
@@ -187,20 +183,6 @@ class ValueStage(StageModule):
                 for name in ("v_loss", "q_loss", "actor_loss", "v_mean")
             }
         )
-
-    def setup(self, stage: str) -> None:
-        super().setup(stage)
-        if self.reads_previous and not bool((self.change_std > 0).any()):
-            dm = self.trainer.datamodule
-            if dm is None or not hasattr(dm, "train_steps"):
-                raise ValueError(
-                    "a value stage with previous_observation trains on a TrajectoryDataModule "
-                    "(it sets the change's scale from the training steps)"
-                )
-            store, steps = dm.trajectories, dm.train_steps
-            change = store.observations[steps] - store.previous_observations[steps]
-            std = change.astype(np.float64).std(axis=0)
-            self.change_std.copy_(torch.from_numpy(np.where(std < 1e-6, 1.0, std)))
 
     # --- what the pipeline reads ----------------------------------------------------------
 
