@@ -267,7 +267,14 @@ class SteeringActor(Actor):
     4. the best-scoring code (ties to the more probable one) becomes step t's token, its action
        the action. ``select="argmax"`` skips 2-3 and takes the most probable code.
 
-    The parameters are the guidance stage's (``min_prob``, ``action_min_prob``, ``select``).
+    The critic overrides the policy's own pick - the most probable code and the greedy action
+    under it - only when its choice's Q is higher by more than ``q_margin`` (in the return's
+    units): where the critic ties actions up to its noise (deterministic FrozenLake, where every
+    safe action is worth the goal while time is left), its argmax is a coin flip and the policy
+    knows the way.
+
+    The parameters are the guidance stage's (``min_prob``, ``action_min_prob``, ``select``,
+    ``q_margin``).
     """
 
     def __init__(self, policy, guidance, value, num_envs: int, latent=None) -> None:
@@ -293,6 +300,7 @@ class SteeringActor(Actor):
         self.min_prob = float(guidance.hparams.min_prob)
         self.action_min_prob = float(guidance.hparams.get("action_min_prob", 0.0))
         self.select = guidance.hparams.select
+        self.q_margin = float(guidance.hparams.get("q_margin", 0.0))
         #: the chosen code's index per row at the last step (diagnostics)
         self.chosen: torch.Tensor | None = None
 
@@ -327,11 +335,13 @@ class SteeringActor(Actor):
         column[:, -1] = self.tokens[codes]
         window[self.history.column] = column
         states = (observations[rows], timesteps[rows], previous[rows])
+        # the policy's own pick (the most probable code, its greedy action) is ahead by q_margin
+        bonus = self.q_margin * (codes == best_prob[rows]).float()
         if self.discrete and self.action_min_prob > 0:
-            actions, q = self._plausible_actions(window, *states)
+            actions, q = self._plausible_actions(window, *states, bonus)
         else:
             actions = self.policy.predict_action(window)  # (M,) or (M, A)
-            q = self.value.q_value(states[0], actions, *states[1:])  # (M,)
+            q = self.value.q_value(states[0], actions, *states[1:]) + bonus  # (M,)
         # ties (several codes that make the same action) go to the more probable code
         table = torch.full((B, C), float("-inf"))
         table[rows, codes] = q + 1e-6 * probs[rows, codes]
@@ -340,12 +350,14 @@ class SteeringActor(Actor):
         acts[rows, codes] = actions
         return choice, acts[torch.arange(B), choice]
 
-    def _plausible_actions(self, window, observations, timesteps, previous):
+    def _plausible_actions(self, window, observations, timesteps, previous, bonus):
         """Per candidate, the best-Q action among those the guided policy gives probability
-        >= ``action_min_prob`` (its greedy action always). Returns actions (M,), their Q (M,)."""
+        >= ``action_min_prob`` (its greedy action always, ahead by ``bonus``). Returns actions
+        (M,), their scores (M,)."""
         probs = self.policy.action_probs(window)  # (M, n)
         plausible = probs >= self.action_min_prob
-        plausible[torch.arange(len(probs)), probs.argmax(-1)] = True
+        greedy = probs.argmax(-1)
+        plausible[torch.arange(len(probs)), greedy] = True
         q = torch.stack(
             [
                 self.value.q_value(observations, torch.full_like(timesteps, a), timesteps, previous)
@@ -353,6 +365,7 @@ class SteeringActor(Actor):
             ],
             -1,
         )
+        q[torch.arange(len(q)), greedy] += bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 

@@ -83,6 +83,7 @@ PARAM_RULES: dict[str, tuple[Any, str]] = {
     "n_codes": (_positive, "must be >= 1"),
     "min_prob": (lambda x: 0 <= x <= 1, "must be in [0, 1]"),
     "action_min_prob": (lambda x: 0 <= x <= 1, "must be in [0, 1]"),
+    "q_margin": (lambda x: x >= 0, "must be >= 0"),
     "adv_beta": (lambda x: x >= 0, "must be >= 0"),
     "adv_max": (_positive, "must be > 0"),
 }

@@ -21,7 +21,9 @@ like: docs/methods.md, "Hindsight targets do not fix it either"); the policy is 
 codebook entry of its own G_t (label ``guidance_code``), so training and evaluation tokens are
 the same finite set. The steering actor (:class:`d2t2.evaluation.policies.SteeringActor`) picks
 among the codes with probability >= ``min_prob`` by the critic's Q of the action each one makes
-the policy take (``select="q"``), or takes the most probable one (``select="argmax"``).
+the policy take (``select="q"``), or takes the most probable one (``select="argmax"``); with
+discrete actions it picks among the actions the policy gives >= ``action_min_prob``, and it
+overrides the policy's own pick only by more than ``q_margin`` of Q.
 
 ``weighting="advantage"`` weights each step's loss by ``min(exp(adv_beta * A), adv_max)`` with
 A = Q(s_t, a_t) - V(s_t) from the value stage (label columns ``q_value``, ``value``),
@@ -108,6 +110,7 @@ class GuidanceStage(TransformerStage):
         select: str = "q",
         min_prob: float = 0.05,
         action_min_prob: float = 0.1,
+        q_margin: float = 0.0,
         codebook_seed: int = 0,
         lr: float = 1e-4,
         weight_decay: float = 1e-4,
