@@ -87,11 +87,15 @@ class _Guidance:
 
     codebook_head = True
 
-    def __init__(self, probs, select="q", min_prob=0.05, action_min_prob=0.0):
+    def __init__(self, probs, select="q", min_prob=0.05, action_min_prob=0.0, q_margin=0.0):
         self.probs = torch.tensor(probs)
         self.code_valid = torch.ones(3, dtype=torch.bool)
         self.hparams = _Hp(
-            context_length=2, min_prob=min_prob, select=select, action_min_prob=action_min_prob
+            context_length=2,
+            min_prob=min_prob,
+            select=select,
+            action_min_prob=action_min_prob,
+            q_margin=q_margin,
         )
 
     def codes(self):
@@ -168,6 +172,20 @@ def test_the_policy_proposes_and_the_critic_picks_among_plausible_actions():
     assert action == [0, 0]  # only the greedy action is plausible enough
 
 
+def test_the_critic_overrides_the_policys_own_pick_only_by_more_than_q_margin():
+    # among the plausible actions of the one candidate code: the critic prefers action 1 by 0.004
+    q = [1.0, 1.004, 0.0]
+    assert _act(_Guidance([0.97, 0.02, 0.01], action_min_prob=0.1), q)[0] == [1, 1]
+    kw = dict(action_min_prob=0.1, q_margin=0.01)
+    assert _act(_Guidance([0.97, 0.02, 0.01], **kw), q)[0] == [0, 0]  # a tie up to the margin
+    kw["q_margin"] = 0.001
+    assert _act(_Guidance([0.97, 0.02, 0.01], **kw), q)[0] == [1, 1]
+    # among codes: code 2's action beats the most probable code's by 2
+    action, actor = _act(_Guidance([0.6, 0.3, 0.1], q_margin=2.5), q=[0.0, 1.0, 2.0])
+    assert action == [0, 0] and actor.chosen.tolist() == [0, 0]
+    assert _act(_Guidance([0.6, 0.3, 0.1], q_margin=1.5), q=[0.0, 1.0, 2.0])[0] == [2, 2]
+
+
 def _policy_losses(advantages, stats, **weighting):
     """The plain and the advantage-weighted policy's loss at every real step of the same window
     batch, with the same weights; ``advantages`` (a constant) is Q - V at every step."""
@@ -211,3 +229,14 @@ def test_tailgate_steering_weights_its_policy_and_a_method_without_a_critic_cann
     assert iql["expectile"] == 0.7 and iql["previous_observation"] is True
     with pytest.raises(ConfigError, match="weighting=advantage reads the value stage"):
         load_experiment("tailgate-bc", {"stages.policy.params.weighting": "advantage"})
+
+
+def test_frozenlake_steering_keeps_the_policys_pick_on_ties_and_reads_the_whole_support():
+    for method in ("d2t2-steer-n", "d2t2-steer"):
+        guidance = load_experiment(f"frozenlake-{method}").stages["guidance"].params
+        assert guidance["head"] == "codebook"
+        assert guidance["q_margin"] == 0.01 and guidance["action_min_prob"] == 0.05
+    # the paper's D2T2 on the same task has no actor settings of ours
+    assert "q_margin" not in load_experiment("frozenlake-d2t2").stages["guidance"].params
+    with pytest.raises(ConfigError, match="q_margin"):
+        load_experiment("frozenlake-d2t2-steer-n", {"stages.guidance.params.q_margin": -0.1})

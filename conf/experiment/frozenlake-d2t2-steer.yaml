@@ -1,0 +1,13 @@
+# Ours (with the VAE) on FrozenLake: the actor settings of frozenlake-d2t2-steer-n.yaml
+# (measured there, without the VAE).
+extends: frozenlake
+method: d2t2-steer
+stages:
+  guidance:
+    params:
+      head: codebook
+      q_margin: 0.01
+      action_min_prob: 0.05
+  latent:
+    params:
+      input_column: guidance_code
