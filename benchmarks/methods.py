@@ -197,10 +197,17 @@ def backfill_recipe(row: dict, home: Path) -> dict:
 
 
 def run_combo(
-    task: str, condition: str, seed: int, methods: list[str], home: str, overrides: dict
+    task: str,
+    condition: str,
+    seed: int,
+    methods: list[str],
+    home: str,
+    overrides: dict,
+    update: bool = False,
 ) -> dict:
     """All methods on the dataset of (condition, seed); one JSON file. ``overrides`` (``--set``)
-    apply to every method after the bench budget."""
+    apply to every method after the bench budget. ``update``: replace only these methods' rows
+    of the existing file, whose budget must be this one."""
     os.environ["D2T2_HOME"] = home
     os.environ.setdefault("MINARI_DATASETS_PATH", str(Path(home) / "minari"))
     os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{Path(home) / 'mlflow.db'}")
@@ -276,9 +283,21 @@ def run_combo(
             "eval_s": time.perf_counter() - started - trained,
         }
     path = combo_path(task, condition, seed)
+    if update:
+        out["methods"] = merged_rows(path, out)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(out, indent=2, default=float) + "\n")
     return out
+
+
+def merged_rows(path: Path, out: dict) -> dict:
+    """The method rows of the file at ``path`` with ``out``'s replacing theirs (``--update``)."""
+    old = json.loads(path.read_text())
+    if json.loads(json.dumps(old["budget"], default=float)) != json.loads(
+        json.dumps(out["budget"], default=float)
+    ):
+        raise ValueError(f"{path}: made with another budget; rerun every method with --fresh")
+    return {**old["methods"], **out["methods"]}
 
 
 def gambling_decisions(traces, state: str, steps: int = 3) -> dict:
@@ -326,18 +345,26 @@ def cmd_run(args) -> None:
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         sys.exit(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
-    todo = [
-        (c, s)
-        for c in conditions
-        for s in seeds
-        if args.fresh or not combo_path(args.task, c, s).is_file()
-    ]
+    if args.update and args.fresh:
+        sys.exit("--update keeps the other methods' rows, --fresh reruns everything: choose one")
+
+    def wanted(path: Path) -> bool:
+        return path.is_file() if args.update else args.fresh or not path.is_file()
+
+    todo = [(c, s) for c in conditions for s in seeds if wanted(combo_path(args.task, c, s))]
     print(f"{args.task}: {len(todo)} of {len(conditions) * len(seeds)} (condition, seed) to run")
     started = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
         futures = {
             pool.submit(
-                run_combo, args.task, c, s, methods, str(Path(args.home).resolve()), overrides
+                run_combo,
+                args.task,
+                c,
+                s,
+                methods,
+                str(Path(args.home).resolve()),
+                overrides,
+                args.update,
             ): (c, s)
             for c, s in todo
         }
@@ -514,6 +541,12 @@ def main() -> None:
     run.add_argument("--workers", type=int, default=2)
     run.add_argument("--home", default="/tmp/d2t2-bench", help="stage cache, datasets, MLflow")
     run.add_argument("--fresh", action="store_true", help="rerun finished combinations too")
+    run.add_argument(
+        "--update",
+        action="store_true",
+        help="rerun --methods on the finished combinations only and replace their rows, keeping "
+        "the other methods' (same budget only): for a change that touches only these methods",
+    )
     run.add_argument(
         "--set",
         action="append",
