@@ -196,6 +196,35 @@ def backfill_recipe(row: dict, home: Path) -> dict:
         return {}
 
 
+def combo_budget(task: str, condition: str, seed: int, overrides: dict) -> dict:
+    """The pipeline overrides of every method on (condition, seed): the bench budget, the task's
+    condition and extras, the seeds, then ``overrides``."""
+    spec = TASKS[task]
+    return {
+        **BENCH,
+        spec["key"]: condition,
+        **spec["extra"](condition),
+        "seed": seed,
+        "data.seed": seed,
+        **overrides,
+    }
+
+
+def evaluate_combo(bundle_path, task: str, seed: int, **kwargs):
+    """``bundle_path`` on the task's evaluation episodes of ``seed`` (the same for every method)."""
+    from d2t2.evaluation import evaluate_bundle
+
+    spec = TASKS[task]
+    return evaluate_bundle(
+        bundle_path,
+        episodes=spec["episodes"],
+        num_envs=spec["num_envs"],
+        seed=10_000 + 1000 * seed,
+        progress=False,
+        **kwargs,
+    )
+
+
 def run_combo(
     task: str,
     condition: str,
@@ -217,19 +246,11 @@ def run_combo(
     torch.set_flush_denormal(True)
     from d2t2.data.info import summarize
     from d2t2.data.sources import load_trajectories
-    from d2t2.evaluation import evaluate_bundle
     from d2t2.home import atomic_write_text
     from d2t2.pipeline import run_pipeline
 
     spec = TASKS[task]
-    base = {
-        **BENCH,
-        spec["key"]: condition,
-        **spec["extra"](condition),
-        "seed": seed,
-        "data.seed": seed,
-        **overrides,
-    }
+    base = combo_budget(task, condition, seed, overrides)
     out: dict = {"task": task, "condition": condition, "seed": seed, "budget": base}
     out["methods"] = {}
     data_summary = None
@@ -265,14 +286,7 @@ def run_combo(
         if evaluation == "grid":
             top = data_summary["return_max"]
             grid = [round(f * top, 6) for f in RTG_FRACTIONS]
-        evaluated = evaluate_bundle(
-            result.bundle_path,
-            episodes=spec["episodes"],
-            num_envs=spec["num_envs"],
-            seed=10_000 + 1000 * seed,
-            rtg_grid=grid,
-            progress=False,
-        )
+        evaluated = evaluate_combo(result.bundle_path, task, seed, rtg_grid=grid)
         if task == "gambling":
             evaluated.metrics.update(gambling_decisions(evaluated.traces, condition))
         out["methods"][label] = {

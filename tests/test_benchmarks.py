@@ -70,3 +70,17 @@ def test_report_gives_mean_and_standard_error_over_seeds(methods, tmp_path, caps
 def test_report_without_results_says_what_to_run(methods, tmp_path):
     with pytest.raises(SystemExit, match="run frozenlake"):
         methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path)))
+
+
+def test_update_replaces_the_rerun_methods_rows_and_keeps_the_others(methods):
+    write_combo(methods, "0.6", 0, {"BC": 0.5, "IQL": 0.7})
+    path = methods.combo_path("frozenlake", "0.6", 0)
+    old = json.loads(path.read_text())
+    rerun = {"budget": old["budget"], "methods": {"IQL": {"metrics": {"success_rate": 0.9}}}}
+    merged = methods.merged_rows(path, rerun)
+    assert list(merged) == ["BC", "IQL"]
+    assert merged["BC"] == old["methods"]["BC"]
+    assert merged["IQL"]["metrics"]["success_rate"] == 0.9
+    # rows made with another budget are not comparable: refused
+    with pytest.raises(ValueError, match="another budget"):
+        methods.merged_rows(path, {**rerun, "budget": {"data.recipe_params.p": "0.8"}})

@@ -1,0 +1,84 @@
+"""Ours' actor settings, screened on trained stages (docs/methods.md, "Ties and the support on
+FrozenLake").
+
+    python benchmarks/diagnostics/steering_settings.py TASK CONDITION SEEDS SETTINGS [key=value ...]
+
+    e.g. ... frozenlake 1.0 0,1,2,3,4 0:0.1,0.01:0.1,0.01:0.05
+
+For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
+``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION with the bench
+budget, then evaluates the *same* bundle on that script's evaluation episodes once per setting
+``q_margin:action_min_prob`` (the steering actor's, docs/methods.md) and prints the success rate
+(PointMaze: the normalised score; Tailgate and gambling: the mean return) per seed and the
+mean over seeds. The settings are applied at evaluation only,
+so the policy and g_zeta are the same for every setting; the method's config values are what the
+stages were trained with. Extra ``key=value`` are pipeline overrides.
+
+A seed trained here in one pipeline on a fresh home is another draw of g_zeta and the policy
+than the same seed in ``benchmarks/methods.py``, where a baseline trained the value stage first
+(the pipeline seeds once per run, so the stages after a cached one start from another random
+state).
+"""
+
+import sys
+from contextlib import contextmanager
+
+from bench_setup import bench_methods, use_bench_home
+
+use_bench_home()
+methods = bench_methods()
+
+from d2t2.evaluation import policies  # noqa: E402
+from d2t2.pipeline import run_pipeline  # noqa: E402
+
+#: what each task's table reports first (docs/results.md)
+SCORE = {"pointmaze": "normalized_score_mean", "tailgate": "return_mean", "gambling": "return_mean"}
+
+
+@contextmanager
+def actor_settings(q_margin: float, action_min_prob: float):
+    """Every SteeringActor built inside takes these settings instead of its bundle's."""
+    build = policies.SteeringActor.__init__
+
+    def patched(self, *args, **kwargs):
+        build(self, *args, **kwargs)
+        self.q_margin, self.action_min_prob = q_margin, action_min_prob
+
+    policies.SteeringActor.__init__ = patched
+    try:
+        yield
+    finally:
+        policies.SteeringActor.__init__ = build
+
+
+def main() -> None:
+    if len(sys.argv) < 5:
+        sys.exit(__doc__.split("\n\n")[1])
+    task, condition = sys.argv[1], sys.argv[2]
+    seeds = [int(s) for s in sys.argv[3].split(",")]
+    settings = [tuple(float(x) for x in item.split(":")) for item in sys.argv[4].split(",")]
+    overrides = dict(kv.split("=", 1) for kv in sys.argv[5:])
+    spec = methods.TASKS[task]
+    experiment, extra = methods.experiment_of(spec["experiment"], "d2t2-steer-n")
+    rows = {}
+    for seed in seeds:
+        base = methods.combo_budget(task, condition, seed, overrides)
+        result = run_pipeline(
+            experiment, {**base, **extra}, progress=False, evaluate=False, register=False
+        )
+        rows[seed] = {}
+        for q_margin, action_min_prob in settings:
+            with actor_settings(q_margin, action_min_prob):
+                metrics = methods.evaluate_combo(result.bundle_path, task, seed).metrics
+            rows[seed][f"{q_margin:g} / {action_min_prob:g}"] = round(
+                metrics[SCORE.get(task, "success_rate")], 3
+            )
+        print(f"{task} {condition} seed {seed}: {rows[seed]}", flush=True)
+    columns = list(next(iter(rows.values())))
+    print("q_margin / action_min_prob | " + " | ".join(columns))
+    means = [sum(rows[s][c] for s in rows) / len(rows) for c in columns]
+    print(f"mean over {len(rows)} seeds | " + " | ".join(f"{m:.3f}" for m in means))
+
+
+if __name__ == "__main__":
+    main()
