@@ -102,6 +102,28 @@ def test_a_truncated_checkpoint_starts_the_stage_over(tmp_path, caplog, monkeypa
     assert [r for r in caplog.records if "truncated" in r.getMessage()]
 
 
+def test_a_cache_from_another_version_of_the_stage_trains_it_from_the_start(tmp_path, caplog):
+    """Weights whose keys the stage no longer has (a buffer of an older version): the entry's
+    checkpoint has them too, so resuming from it would fail the same way."""
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    first = run_pipeline("gambling-bc", home=tmp_path, **RUN)
+    directory = first.stages["policy"].directory
+    weights = load_file(directory / "model.safetensors")
+    save_file({**weights, "retired_buffer": torch.zeros(2)}, directory / "model.safetensors")
+    checkpoint = directory / "checkpoints" / "last.ckpt"
+    state = torch.load(checkpoint, weights_only=False)
+    state["state_dict"]["retired_buffer"] = torch.zeros(2)
+    torch.save(state, checkpoint)
+    with caplog.at_level("WARNING", logger="d2t2"):
+        again = run_pipeline("gambling-bc", home=tmp_path, **RUN)
+    assert not again.stages["policy"].cached
+    assert "retired_buffer" not in load_file(directory / "model.safetensors")
+    assert [r for r in caplog.records if "from the start" in r.getMessage()]
+    assert run_pipeline("gambling-bc", home=tmp_path, **RUN).stages["policy"].cached
+
+
 # --- names that become paths ---------------------------------------------------------------
 
 

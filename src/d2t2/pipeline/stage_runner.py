@@ -112,10 +112,23 @@ def _load(name: str, stage_cls, params: dict[str, Any], directory: Path) -> Stag
         module.load_state_dict(load_file(directory / "model.safetensors"))
     except (OSError, ValueError, RuntimeError, SafetensorError) as err:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        done.unlink(missing_ok=True)
+        checkpoint = directory / "checkpoints" / "last.ckpt"
+        if isinstance(err, RuntimeError) and checkpoint.is_file():
+            # weights of another version of the stage (keys or shapes it no longer has): the
+            # entry's checkpoint is of that version too, resuming from it would fail the same way
+            checkpoint.replace(checkpoint.with_suffix(".ckpt.broken"))
+            log.warning(
+                "d2t2: stage %s cache %s does not fit this version of the stage (%s); training "
+                "it from the start",
+                name,
+                directory,
+                reason,
+            )
+            return None
         log.warning(
             "d2t2: stage %s cache %s is unreadable (%s); training it again", name, directory, reason
         )
-        done.unlink(missing_ok=True)
         return None
     module.eval()
     return StageResult(name, directory.name, directory, module, True, info.get("metrics", {}))
