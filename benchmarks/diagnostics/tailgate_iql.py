@@ -26,7 +26,6 @@ import torch  # noqa: E402
 
 from d2t2.data.sources import load_trajectories  # noqa: E402
 from d2t2.envs.tailgate import TailgateEnv  # noqa: E402
-from d2t2.evaluation import evaluate_bundle  # noqa: E402
 from d2t2.pipeline import run_pipeline  # noqa: E402
 from d2t2.stages.common import advantage_stats, advantage_weights  # noqa: E402
 
@@ -70,21 +69,13 @@ def main() -> None:
     seed = int(args[1]) if len(args) > 1 else 0
     expectiles = (args[2] if len(args) > 2 else "0.7,0.5").split(",")
     for expectile in expectiles:
-        overrides = {
-            **methods.BENCH,
-            **methods.TASKS["tailgate"]["extra"](d_mark),
-            "data.recipe_params.d_mark": d_mark,
-            "seed": seed,
-            "data.seed": seed,
-            "stages.value.params.expectile": float(expectile),
-            **user,
-        }
+        overrides = methods.combo_budget(
+            "tailgate", d_mark, seed, {"stages.value.params.expectile": float(expectile), **user}
+        )
         result = run_pipeline(
             "tailgate-iql", overrides, progress=False, evaluate=False, register=False
         )
-        evaluation = evaluate_bundle(
-            result.bundle_path, episodes=100, num_envs=10, seed=10_000 + 1000 * seed, progress=False
-        )
+        evaluation = methods.evaluate_combo(result.bundle_path, "tailgate", seed)
         stage = result.stages["value"].module
         store = load_trajectories(result.dataset_id)
         states = torch.as_tensor(store.observations, dtype=torch.float32)

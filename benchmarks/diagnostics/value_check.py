@@ -93,14 +93,7 @@ def main() -> int:
     print("|---|---|---|---|---|---|")
     failed = []
     for seed in seeds:
-        overrides = {
-            **methods.BENCH,
-            "data.recipe_params.p": p,
-            **methods.TASKS[task]["extra"](p),
-            "seed": seed,
-            "data.seed": seed,
-            **user,
-        }
+        overrides = methods.combo_budget(task, p, seed, user)
         result = run_pipeline(
             "frozenlake-iql", overrides, progress=False, evaluate=False, register=False
         )
