@@ -18,6 +18,8 @@ from d2t2.envs.frozenlake import (
     AGENT_COLOUR,
     LAKE_COLOURS,
     StochasticFrozenLakeEnv,
+    empirical_model,
+    finite_horizon_value_iteration,
     optimal_policy,
     optimal_success_probability,
     policy_success_probability,
@@ -191,6 +193,62 @@ def test_value_iteration_matches_monte_carlo_on_4x4():
     assert policy_success_probability(np.full((16, 4), 0.25), "4x4", p, horizon) < 0.1 * exact
     assert optimal_success_probability("4x4", 1.0) == pytest.approx(1.0)
     assert optimal_success_probability("4x4", 0.6, horizon=5) < exact  # too short to be safe
+
+
+def test_value_iteration_expectile_runs_from_the_weights_policy_to_the_optimum():
+    """IQL's in-sample value (``expectile``): at tau 0.5 it evaluates the weights' policy, it
+    rises with tau and reaches the optimum as tau -> 1; unavailable actions are never taken."""
+    p, horizon = 0.6, 100
+    trans, reward, terminal, start = transition_model("4x4", p)
+    behaviour = np.random.default_rng(0).dirichlet(np.ones(4), size=16)
+    optimum = optimal_success_probability("4x4", p, horizon)
+
+    def start_value(tau, **kw):
+        values, policy = finite_horizon_value_iteration(
+            trans, reward, terminal, horizon, action_weights=behaviour, expectile=tau, **kw
+        )
+        return float(start @ values[horizon]), policy
+
+    mean, _ = start_value(0.5)
+    assert mean == pytest.approx(policy_success_probability(behaviour, "4x4", p, horizon))
+    rising = [start_value(tau)[0] for tau in (0.5, 0.7, 0.9, 0.99, 0.99999)]
+    assert rising == sorted(rising) and rising[0] < 0.5 * optimum
+    assert rising[-1] == pytest.approx(optimum, abs=1e-3)
+    # without a move (action 0 = left) nowhere, the policy never takes it
+    available = np.ones((16, 4), dtype=bool)
+    available[:, 0] = False
+    _, policy = start_value(None, available=available)
+    assert (policy != 0).all()
+
+
+def test_empirical_model_of_a_dataset_estimates_the_true_model():
+    p, rng = 0.6, np.random.default_rng(1)
+    trans, reward, terminal, _ = transition_model("4x4", p)
+    cells = np.repeat(np.flatnonzero(~terminal), 4 * 500)
+    actions = np.tile(np.repeat(np.arange(4), 500), int((~terminal).sum()))
+    cells, actions = cells[actions != 3], actions[actions != 3]  # the data never moves up
+    next_cells = np.array(
+        [rng.choice(16, p=trans[c, a]) for c, a in zip(cells, actions, strict=True)]
+    )
+    rewards = (next_cells == 15).astype(float)  # 1 on reaching the goal
+    model, mean_reward, seen, frequencies = empirical_model(
+        cells, actions, next_cells, rewards, 16, 4
+    )
+    live = ~terminal
+    assert (seen[live, :3]).all() and not seen[:, 3].any() and not seen[terminal].any()
+    assert np.abs(model[live, :3] - trans[live, :3]).max() < 0.1
+    assert np.abs(mean_reward[live, :3] - reward[live, :3]).max() < 0.1
+    assert frequencies[live] == pytest.approx(np.tile([1 / 3, 1 / 3, 1 / 3, 0], (live.sum(), 1)))
+    values, policy = finite_horizon_value_iteration(
+        model, mean_reward, terminal, 100, available=seen
+    )
+    assert (policy[:, live] != 3).all()
+    # the data's own MDP is solvable near the true optimum without the unseen move
+    without_up = np.where(seen[..., None], trans, 0.0)
+    exact_values, _ = finite_horizon_value_iteration(
+        without_up, reward, terminal, 100, available=seen
+    )
+    assert values[100, 0] == pytest.approx(exact_values[100, 0], abs=0.05)
 
 
 # --- Tailgate -------------------------------------------------------------------------------

@@ -12,9 +12,17 @@ probability within 100 steps of
   the critic is time-aware),
 * the IQL actor (greedy),
 * the data's greedy behaviour (the recipe's metadata: what a perfect behaviour cloner gets),
+* the greedy policy of IQL's *fixed point* on the data: the MDP the dataset's transitions
+  estimate (counts), solved exactly with V the stage's expectile of Q over the data's action
+  frequencies - what the learner converges to with unlimited updates and an exact critic,
+* the optimum of that data MDP (V the max over the actions the data has in each cell): the best
+  any learner that trusts only the data can do,
 
 and counts the visited cells where the IQL actor's action differs from the data's most
-frequent action there (0 = the actor is behaviour cloning). Extra ``key=value`` are pipeline
+frequent action there (0 = the actor is behaviour cloning). ``V(start)`` compares the learned V
+at the start with 100 steps left to the fixed point's and the true optimum's: a learned V near
+the fixed point's and below the optimum is the expectile's in-sample underestimate (the data
+rarely takes the best action), not the learner's error. Extra ``key=value`` are pipeline
 overrides (e.g. ``stages.value.trainer.max_steps=10000``).
 
 The check (exit status 1 when it fails): at p = 0.6, argmax Q reaches ``MIN_GREEDY_Q[TASK]``
@@ -35,6 +43,7 @@ import torch  # noqa: E402
 
 from d2t2.data.sources import load_trajectories  # noqa: E402
 from d2t2.envs.frozenlake import (  # noqa: E402
+    empirical_model,
     finite_horizon_value_iteration,
     policy_success_probability,
     resolve_desc,
@@ -62,13 +71,17 @@ def greedy_q_policy(stage, n_s: int, n_a: int) -> np.ndarray:
     return np.broadcast_to(np.stack(rows), (HORIZON, n_s)) if len(rows) == 1 else np.stack(rows)
 
 
-def data_mode(dataset_id: str, n_s: int, n_a: int) -> tuple[np.ndarray, np.ndarray]:
-    """The most frequent action of the data in each cell, and which cells the data visits."""
+def data_model(dataset_id: str, n_s: int, n_a: int):
+    """:func:`empirical_model` of the dataset's transitions."""
     store = load_trajectories(dataset_id)
-    cells = store.observations.argmax(1)
-    counts = np.zeros((n_s, n_a))
-    np.add.at(counts, (cells, store.actions.astype(int)), 1)
-    return counts.argmax(1), counts.sum(1) > 0
+    return empirical_model(
+        store.observations.argmax(1),
+        store.actions.astype(int),
+        store.next_observations.argmax(1),
+        store.rewards.astype(np.float64),
+        n_s,
+        n_a,
+    )
 
 
 def main() -> int:
@@ -88,9 +101,11 @@ def main() -> int:
     threshold = MIN_GREEDY_Q.get(task) if float(p) == 0.6 else None
     print(
         f"| seed | argmax Q | IQL actor | greedy behaviour | actor != data's mode (cells) "
-        f"| optimum |  ({task}, p = {p}, {user or 'bench budget'})"
+        f"| IQL's fixed point on the data | the data MDP's optimum | optimum "
+        f"| V(start): learned / fixed point / optimum |  ({task}, p = {p}, "
+        f"{user or 'bench budget'})"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     failed = []
     for seed in seeds:
         overrides = methods.combo_budget(task, p, seed, user)
@@ -101,14 +116,33 @@ def main() -> int:
         with torch.no_grad():
             actor = stage.act(torch.eye(n_s)).numpy().astype(int).reshape(-1)
         greedy_q = exact(greedy_q_policy(stage, n_s, n_a))
-        mode, visited = data_mode(result.dataset_id, n_s, n_a)
-        live = visited & ~terminal
+        model, mean_reward, seen, frequencies = data_model(result.dataset_id, n_s, n_a)
+        mode = frequencies.argmax(1)
+        live = seen.any(1) & ~terminal
         differs = int((actor != mode)[live].sum())
+        fixed_values, fixed_policy = finite_horizon_value_iteration(
+            model,
+            mean_reward,
+            terminal,
+            HORIZON,
+            available=seen,
+            action_weights=frequencies,
+            expectile=float(stage.hparams.expectile),
+        )
+        _, data_policy = finite_horizon_value_iteration(
+            model, mean_reward, terminal, HORIZON, available=seen
+        )
+        start_cell = int(np.argmax(start))
+        steps = torch.zeros(1, dtype=torch.long) if stage.time_aware else None
+        with torch.no_grad():
+            learned_v = float(stage.value(torch.eye(n_s)[[start_cell]], steps)[0])
         facts = methods.recipe_facts(result.dataset_id).get("greedy_success")
         behaviour = "-" if facts is None else f"{facts:.3f}"
         print(
             f"| {seed} | {greedy_q:.3f} | {exact(actor):.3f} | {behaviour} | {differs} of "
-            f"{int(live.sum())} | {optimum:.3f} |",
+            f"{int(live.sum())} | {exact(fixed_policy):.3f} | {exact(data_policy):.3f} "
+            f"| {optimum:.3f} | {learned_v:.3f} / {fixed_values[HORIZON, start_cell]:.3f} / "
+            f"{values[HORIZON, start_cell]:.3f} |",
             flush=True,
         )
         if threshold is not None and (greedy_q < threshold or differs == 0):

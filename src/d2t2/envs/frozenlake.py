@@ -196,7 +196,14 @@ def transition_model(
 
 
 def finite_horizon_value_iteration(
-    trans: np.ndarray, reward: np.ndarray, terminal: np.ndarray, horizon: int
+    trans: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    horizon: int,
+    *,
+    available: np.ndarray | None = None,
+    action_weights: np.ndarray | None = None,
+    expectile: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Backward induction over ``horizon`` steps, undiscounted (the time limit is the horizon).
 
@@ -204,16 +211,68 @@ def finite_horizon_value_iteration(
     left, and ``policy`` (horizon, S) int, ``policy[t]`` = optimal action at time step t (k =
     horizon - t steps left). Ties go to the lowest action index, so the policy is deterministic.
     Terminal states are absorbing with value 0.
+
+    ``available`` (S, A) bool restricts both the max and the policy to those actions (a state
+    with none has value 0). ``expectile`` tau replaces the max by IQL's in-sample value: the
+    tau-expectile of Q(s, .) over the actions weighted by ``action_weights`` (S, A), the data's
+    action frequencies (Kostrikov et al. 2022, eq. 5: V's expectile loss at its fixed point);
+    tau = 0.5 is the weighted mean (the weights' policy evaluated), tau -> 1 the max. The policy
+    is still the argmax of Q.
     """
-    n_s = trans.shape[0]
+    n_s, n_a = trans.shape[:2]
+    if available is None:
+        available = np.ones((n_s, n_a), dtype=bool)
+    live = available.any(axis=1) & ~terminal
     values = np.zeros((horizon + 1, n_s))
     policy = np.zeros((horizon, n_s), dtype=np.int64)
     for k in range(1, horizon + 1):
         q = reward + trans @ values[k - 1]  # (S, A)
         q[terminal] = 0.0
-        values[k] = q.max(axis=1)
-        policy[horizon - k] = q.argmax(axis=1)
+        masked = np.where(available, q, -np.inf)
+        if expectile is None:
+            values[k] = np.where(live, masked.max(axis=1), 0.0)
+        else:
+            weights = np.where(available, action_weights, 0.0)
+            values[k] = np.where(live, _weighted_expectile(q, weights, expectile), 0.0)
+        policy[horizon - k] = masked.argmax(axis=1)
     return values, policy
+
+
+def _weighted_expectile(q: np.ndarray, weights: np.ndarray, tau: float) -> np.ndarray:
+    """Per row, the v solving tau E[(q - v)+] = (1 - tau) E[(v - q)+] under ``weights``: the
+    minimiser of the expectile loss (bisection; the left side minus the right falls with v)."""
+    lo, hi = q.min(axis=1), q.max(axis=1)
+    for _ in range(60):
+        v = (lo + hi) / 2
+        above = (weights * np.maximum(q - v[:, None], 0.0)).sum(axis=1)
+        below = (weights * np.maximum(v[:, None] - q, 0.0)).sum(axis=1)
+        higher = tau * above > (1 - tau) * below
+        lo, hi = np.where(higher, v, lo), np.where(higher, hi, v)
+    return (lo + hi) / 2
+
+
+def empirical_model(
+    cells: np.ndarray,
+    actions: np.ndarray,
+    next_cells: np.ndarray,
+    rewards: np.ndarray,
+    n_s: int,
+    n_a: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The MDP a dataset's transitions estimate (counts): ``P`` (S, A, S'), ``R`` (S, A) mean
+    reward, ``seen`` (S, A) bool (the pairs the data has), ``frequencies`` (S, A) the data's
+    action frequencies per cell. Unseen pairs have no transitions. Solved with
+    :func:`finite_horizon_value_iteration` (``available=seen``) it is the best any learner that
+    trusts only the data can do; with ``expectile`` it is IQL's fixed point on the data."""
+    counts = np.zeros((n_s, n_a, n_s))
+    np.add.at(counts, (cells, actions, next_cells), 1.0)
+    reward_sum = np.zeros((n_s, n_a))
+    np.add.at(reward_sum, (cells, actions), rewards)
+    visits = counts.sum(axis=2)
+    seen = visits > 0
+    safe = np.maximum(visits, 1.0)
+    frequencies = visits / np.maximum(visits.sum(axis=1, keepdims=True), 1.0)
+    return counts / safe[..., None], reward_sum / safe, seen, frequencies
 
 
 def optimal_policy(
@@ -295,6 +354,7 @@ __all__ = [
     "DEFAULT_HORIZON",
     "DEFAULT_P",
     "StochasticFrozenLakeEnv",
+    "empirical_model",
     "finite_horizon_value_iteration",
     "optimal_policy",
     "optimal_success_probability",
