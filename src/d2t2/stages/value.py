@@ -43,6 +43,13 @@ first step: the lead's acceleration is in the input. Every caller passes ``previ
 transitions view carries ``previous_observations``; the evaluation actors keep the last
 observation).
 
+Bounded targets (``return_min`` / ``return_max``, reward units, off by default). Where the
+task's returns have known bounds (FrozenLake: 0 and 1), the Q regression target r + gamma V(s')
+is clamped to them. Undiscounted bootstrapping (gamma 1) towards a near-max expectile has no
+contraction to keep the critics' noise from compounding: on deterministic FrozenLake with
+expectile 0.99 V(start) reached 2.6 and 4.4 against a maximum of 1, and 1.04-1.05 with the bounds
+(docs/results.md, the value check).
+
 Update budget. The three losses have three optimisers under manual optimisation, and Lightning's
 ``global_step`` counts every optimiser step (Lightning issue #17958): ``Trainer(max_steps=N)``
 would stop after N/3 agent updates. This stage counts agent updates in its ``updates`` buffer
@@ -150,10 +157,16 @@ class ValueStage(StageModule):
         horizon: int | None = None,
         time_relabel: bool = False,
         previous_observation: bool = False,
+        return_min: float | None = None,
+        return_max: float | None = None,
         obs_mean: Sequence[float] | None = None,
         obs_std: Sequence[float] | None = None,
     ) -> None:
         super().__init__(obs_dim, grad_clip, obs_mean, obs_std)
+        if return_min is not None and return_max is not None and return_min >= return_max:
+            raise ValueError(
+                f"return_min must be below return_max, got {return_min} and {return_max}"
+            )
         if actor not in ACTOR_KINDS:
             raise ValueError(f"actor must be one of {ACTOR_KINDS}, got {actor!r}")
         if time_aware and not (horizon and horizon > 0):
@@ -360,8 +373,15 @@ class ValueStage(StageModule):
         return asymmetric_l2_loss(adv, self.hparams.expectile), adv
 
     def _q_loss(self, next_v, x, actions, rewards, terminals) -> torch.Tensor:
-        """TD regression of both critics to r + gamma (1 - done) V(s')."""
+        """TD regression of both critics to r + gamma (1 - done) V(s'), within the return bounds
+        when they are set."""
         targets = rewards + (1.0 - terminals) * self.hparams.gamma * next_v
+        low, high = self.hparams.get("return_min"), self.hparams.get("return_max")
+        if low is not None or high is not None:  # the task's return bounds (module docstring)
+            scale = self.hparams.reward_scale
+            targets = targets.clamp(
+                min=None if low is None else low * scale, max=None if high is None else high * scale
+            )
         q1, q2 = self.q_net.both(x, actions)
         return (F.mse_loss(q1, targets) + F.mse_loss(q2, targets)) / 2
 
