@@ -19,7 +19,14 @@ stages:
       # against ~0.733 for the best stationary policy at p = 0.6). FrozenLake's dynamics do not
       # change with time, so every transition trains the critic at every time (time_relabel),
       # undiscounted (gamma 1: the finite horizon is the objective). docs/methods.md.
-      expectile: 0.95
+      # Expectile 0.99, not the paper's 0.9: V is an expectile over the data's actions, and an
+      # epsilon-greedy behaviour rarely takes the best one; at 0.95 IQL's own fixed point on
+      # the data stays well below the optimum (benchmarks/diagnostics/value_check.py). With
+      # gamma 1 a near-max expectile needs the targets bounded by the returns the task can
+      # have (0 and 1): unbounded, V(start) diverged to 2.6-4.4 at p = 1. docs/results.md.
+      expectile: 0.99
+      return_min: 0
+      return_max: 1
       beta: 10.0
       hidden_dim: 128
       gamma: 1.0
