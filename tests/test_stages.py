@@ -9,7 +9,6 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from safetensors.torch import load_file, save_file
 
@@ -310,23 +309,16 @@ def test_iql_value_reaches_expectile_fixed_point():
 def test_value_stage_bounds_its_q_targets_by_the_return_bounds():
     """return_min / return_max (reward units) clamp r + gamma V(s') in the scaled units the
     critics train in; unset, the target is left alone."""
-    x, actions = torch.eye(4), torch.zeros(4, dtype=torch.long)
     next_v = torch.tensor([10.0, -10.0, 0.5, 1.5])  # scaled units, as the stage computes it
-    rewards, terminals = torch.zeros(4), torch.zeros(4)
-
-    def loss_to(stage, targets):
-        q1, q2 = stage.q_net.both(x, actions)
-        return (F.mse_loss(q1, targets) + F.mse_loss(q2, targets)) / 2
-
+    rewards, terminals = torch.zeros(4), torch.tensor([0.0, 0.0, 0.0, 1.0])
     bounded = ValueStage(4, 2, True, gamma=1.0, reward_scale=2.0, return_min=0.0, return_max=1.0)
-    with torch.no_grad():
-        got = bounded._q_loss(next_v, x, actions, rewards, terminals)
-        assert got == pytest.approx(float(loss_to(bounded, torch.tensor([2.0, 0.0, 0.5, 1.5]))))
+    torch.testing.assert_close(
+        bounded._q_targets(next_v, rewards, terminals), torch.tensor([2.0, 0.0, 0.5, 0.0])
+    )
     free = ValueStage(4, 2, True, gamma=1.0, reward_scale=2.0)
-    with torch.no_grad():
-        assert free._q_loss(next_v, x, actions, rewards, terminals) == pytest.approx(
-            float(loss_to(free, next_v))
-        )
+    torch.testing.assert_close(
+        free._q_targets(next_v, rewards, terminals), torch.tensor([10.0, -10.0, 0.5, 0.0])
+    )
     with pytest.raises(ValueError, match="return_min must be below return_max"):
         ValueStage(4, 2, True, return_min=1.0, return_max=1.0)
 

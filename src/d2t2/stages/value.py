@@ -372,16 +372,21 @@ class ValueStage(StageModule):
         adv = target_q - self._v(x)
         return asymmetric_l2_loss(adv, self.hparams.expectile), adv
 
-    def _q_loss(self, next_v, x, actions, rewards, terminals) -> torch.Tensor:
-        """TD regression of both critics to r + gamma (1 - done) V(s'), within the return bounds
-        when they are set."""
+    def _q_targets(self, next_v, rewards, terminals) -> torch.Tensor:
+        """r + gamma (1 - done) V(s'), within the return bounds when they are set (module
+        docstring); scaled units."""
         targets = rewards + (1.0 - terminals) * self.hparams.gamma * next_v
         low, high = self.hparams.get("return_min"), self.hparams.get("return_max")
-        if low is not None or high is not None:  # the task's return bounds (module docstring)
-            scale = self.hparams.reward_scale
-            targets = targets.clamp(
-                min=None if low is None else low * scale, max=None if high is None else high * scale
-            )
+        if low is None and high is None:
+            return targets
+        scale = self.hparams.reward_scale
+        return targets.clamp(
+            min=None if low is None else low * scale, max=None if high is None else high * scale
+        )
+
+    def _q_loss(self, next_v, x, actions, rewards, terminals) -> torch.Tensor:
+        """TD regression of both critics to :meth:`_q_targets`."""
+        targets = self._q_targets(next_v, rewards, terminals)
         q1, q2 = self.q_net.both(x, actions)
         return (F.mse_loss(q1, targets) + F.mse_loss(q2, targets)) / 2
 
