@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 
 from d2t2.cli import main
 from d2t2.methods import METHODS
@@ -75,6 +76,33 @@ def test_a_new_batch_setting_retrains_the_stages(tmp_path, setting):
     changed = run_pipeline("gambling-bc", [setting], smoke=True, home=tmp_path, progress=False)
     assert not changed.stages["policy"].cached
     assert changed.stages["policy"].key != first.stages["policy"].key
+
+
+def test_a_stage_of_its_own_batch_size_trains_on_it_and_only_it_retrains(tmp_path):
+    first = run_pipeline("gambling-d2t2-n", smoke=True, home=tmp_path, progress=False)
+    own = run_pipeline(
+        "gambling-d2t2-n", ["stages.value.batch_size=16"], smoke=True, home=tmp_path, progress=False
+    )
+    assert not own.stages["value"].cached
+    assert own.stages["value"].key != first.stages["value"].key
+
+    def fit_batch_size(stage):
+        return yaml.safe_load((stage.directory / "fit.yaml").read_text())["data"]["batch_size"]
+
+    assert fit_batch_size(own.stages["value"]) == 16
+    # the stages after it keep data.batch_size (8 in smoke mode); they retrain on its labels
+    assert fit_batch_size(own.stages["guidance"]) == fit_batch_size(first.stages["guidance"]) == 8
+    # null is data.batch_size: the same stage as before
+    default = run_pipeline(
+        "gambling-d2t2-n",
+        ["stages.value.batch_size=null"],
+        smoke=True,
+        home=tmp_path,
+        progress=False,
+    )
+    assert (
+        default.stages["value"].cached and default.stages["value"].key == first.stages["value"].key
+    )
 
 
 def test_guidance_stage_cache_follows_the_steering_targets(tmp_path):

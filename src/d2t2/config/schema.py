@@ -126,9 +126,15 @@ class StageConfig:
     kind: str = MISSING
     params: dict[str, Any] = field(default_factory=dict)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    #: this stage's training batches, when not ``data.batch_size`` (IQL's transitions are cheap
+    #: beside the transformers' windows)
+    batch_size: int | None = None
 
     def problems(self) -> dict[str, str]:
-        return nested("trainer", self.trainer.problems())
+        out = nested("trainer", self.trainer.problems())
+        if self.batch_size is not None and self.batch_size < 1:
+            out["batch_size"] = f"must be >= 1 (or null for data.batch_size), got {self.batch_size}"
+        return out
 
 
 @dataclass

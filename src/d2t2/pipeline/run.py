@@ -28,7 +28,13 @@ from d2t2.config.load import load_experiment, parse_overrides
 from d2t2.config.schema import ExperimentConfig, TrainerConfig
 from d2t2.home import d2t2_home, file_lock, inside
 from d2t2.methods import Method, get_method
-from d2t2.pipeline.stage_runner import StageResult, run_stage, stage_key, stage_params
+from d2t2.pipeline.stage_runner import (
+    StageResult,
+    run_stage,
+    stage_batch_size,
+    stage_key,
+    stage_params,
+)
 
 #: What ``--smoke`` shrinks: a handful of steps per stage, a small dataset, two episodes of
 #: evaluation. Stage budgets are set per configured stage and the recipe's own costs by its
@@ -70,6 +76,7 @@ def smoke_overrides(experiment: str) -> dict[str, Any]:
     for stage_name in cfg.stages:
         overrides[f"stages.{stage_name}.trainer.max_steps"] = SMOKE_STEPS
         overrides[f"stages.{stage_name}.trainer.val_check_interval"] = None
+        overrides[f"stages.{stage_name}.batch_size"] = None  # data.batch_size's 8
     return overrides
 
 
@@ -197,19 +204,24 @@ def train_stages(
 
             callbacks.append(RungEvaluations(rungs, report, directory, cfg, evaluate_now))
         # Concurrent sweep trials sharing a stage: one trains it, the others wait and load it.
-        with file_lock(directory):
-            results[name] = run_stage(
-                name,
-                STAGES[cfg.stages[name].kind],
-                params,
-                trainer_steps,
-                cfg.stages[name].trainer,
-                data.dm,
-                directory,
-                steering_gamma=cfg.steering_gamma,
-                progress=progress,
-                callbacks=callbacks,
-            )
+        shared_batch_size = data.dm.batch_size
+        data.dm.batch_size = stage_batch_size(name, cfg)
+        try:
+            with file_lock(directory):
+                results[name] = run_stage(
+                    name,
+                    STAGES[cfg.stages[name].kind],
+                    params,
+                    trainer_steps,
+                    cfg.stages[name].trainer,
+                    data.dm,
+                    directory,
+                    steering_gamma=cfg.steering_gamma,
+                    progress=progress,
+                    callbacks=callbacks,
+                )
+        finally:
+            data.dm.batch_size = shared_batch_size
         if results[name].cached:
             for callback in callbacks:
                 callback.replay()

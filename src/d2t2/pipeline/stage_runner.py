@@ -55,6 +55,12 @@ def stage_params(
     return {**derived, **budget_params, **stage_cfg.params}, trainer_steps
 
 
+def stage_batch_size(name: str, cfg: ExperimentConfig) -> int:
+    """The stage's own ``batch_size``, else ``data.batch_size``."""
+    own = cfg.stages[name].batch_size
+    return cfg.data.batch_size if own is None else int(own)
+
+
 def stage_key(
     name: str, params: dict[str, Any], cfg: ExperimentConfig, dataset: str, inputs: str
 ) -> str:
@@ -63,6 +69,7 @@ def stage_key(
     without touching the value stage)."""
     trainer = to_dict(cfg.stages[name].trainer)
     loader = {k: getattr(cfg.data, k) for k in LOADER_KEYS}
+    loader["batch_size"] = stage_batch_size(name, cfg)
     return config_hash(name, params, trainer, loader, dataset, cfg.seed, inputs)
 
 
@@ -283,4 +290,12 @@ def build_trainer(
     )
 
 
-__all__ = ["LOADER_KEYS", "StageResult", "build_trainer", "run_stage", "stage_key", "stage_params"]
+__all__ = [
+    "LOADER_KEYS",
+    "StageResult",
+    "build_trainer",
+    "run_stage",
+    "stage_batch_size",
+    "stage_key",
+    "stage_params",
+]
