@@ -87,7 +87,7 @@ class _Guidance:
 
     codebook_head = True
 
-    def __init__(self, probs, select="q", min_prob=0.05, action_min_prob=0.0, q_margin=0.0):
+    def __init__(self, probs, select="q", min_prob=0.05, action_min_prob=1.0, q_margin=0.0):
         self.probs = torch.tensor(probs)
         self.code_valid = torch.ones(3, dtype=torch.bool)
         self.hparams = _Hp(
@@ -170,6 +170,9 @@ def test_the_policy_proposes_and_the_critic_picks_among_plausible_actions():
     guidance = _Guidance([0.97, 0.02, 0.01], action_min_prob=0.3)
     action, _ = _act(guidance, q=[0.0, 1.0, 5.0])
     assert action == [0, 0]  # only the greedy action is plausible enough
+    # 0: every action is a candidate - the critic's greedy action, under the most probable code
+    action, actor = _act(_Guidance([0.97, 0.02, 0.01], action_min_prob=0.0), q=[0.0, 1.0, 5.0])
+    assert action == [2, 2] and actor.chosen.tolist() == [0, 0]
 
 
 def test_the_critic_overrides_the_policys_own_pick_only_by_more_than_q_margin():
@@ -235,7 +238,7 @@ def test_frozenlake_steering_keeps_the_policys_pick_on_ties_and_reads_the_whole_
     for method in ("d2t2-steer-n", "d2t2-steer"):
         guidance = load_experiment(f"frozenlake-{method}").stages["guidance"].params
         assert guidance["head"] == "codebook"
-        assert guidance["q_margin"] == 0.01 and guidance["action_min_prob"] == 0.05
+        assert guidance["q_margin"] == 0.01 and guidance["action_min_prob"] == 0.0
     # the paper's D2T2 on the same task has no actor settings of ours
     assert "q_margin" not in load_experiment("frozenlake-d2t2").stages["guidance"].params
     with pytest.raises(ConfigError, match="q_margin"):

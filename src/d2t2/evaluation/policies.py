@@ -262,8 +262,9 @@ class SteeringActor(Actor):
     3. each candidate is scored by Q(s_t, a[, t]) of the value stage - the expected return of
        the action that pursues it, never V(target), which rewards a lucky target. With discrete
        actions, a is the best-Q action among those the guided policy gives probability >=
-       ``action_min_prob`` under that code (its greedy action always): the policy proposes, the
-       critic picks; with continuous ones, the policy's action;
+       ``action_min_prob`` under that code (its greedy action always; 0: every action, 1: the
+       greedy one only): the policy proposes, the critic picks; with continuous ones, the
+       policy's action;
     4. the best-scoring code (ties to the more probable one) becomes step t's token, its action
        the action. ``select="argmax"`` skips 2-3 and takes the most probable code.
 
@@ -337,7 +338,7 @@ class SteeringActor(Actor):
         states = (observations[rows], timesteps[rows], previous[rows])
         # the policy's own pick (the most probable code, its greedy action) is ahead by q_margin
         bonus = self.q_margin * (codes == best_prob[rows]).float()
-        if self.discrete and self.action_min_prob > 0:
+        if self.discrete:
             actions, q = self._plausible_actions(window, *states, bonus)
         else:
             actions = self.policy.predict_action(window)  # (M,) or (M, A)
