@@ -5,9 +5,12 @@
 #   more. The critic is undiscounted and time-aware: on the deterministic map (p = 1) every safe
 #   action is worth the goal while time is left, so its argmax among them is a coin flip by noise,
 #   and ours bumped into walls until time ran out on some seeds.
-# - action_min_prob 0.05: the recipe's behaviours are epsilon-greedy (epsilon 0.4 by default), so
-#   every action has probability >= 0.1 in the data; the default threshold 0.1 sat on that edge
-#   and left it to the policy's estimate which in-support actions the critic may pick.
+# - action_min_prob 0: every action is a candidate for the critic. Every FrozenLake recipe's
+#   behaviour is epsilon-greedy (epsilon 0.4, mixture 0.1), so the data has every action at every
+#   cell it visits and the critic is trained on all of them; a threshold on the guided policy's
+#   probabilities under a candidate code - where the action is nearly determined by the target -
+#   only hid the critic's best action (weak data: 0.622 at 0.05 against 0.672 at ~0, the same
+#   stages; docs/methods.md, "Ties and the support on FrozenLake").
 extends: frozenlake
 method: d2t2-steer-n
 stages:
@@ -15,4 +18,4 @@ stages:
     params:
       head: codebook
       q_margin: 0.01
-      action_min_prob: 0.05
+      action_min_prob: 0.0

@@ -7,7 +7,7 @@ stages:
     params:
       head: codebook
       q_margin: 0.01
-      action_min_prob: 0.05
+      action_min_prob: 0.0
   latent:
     params:
       input_column: guidance_code

@@ -12,6 +12,10 @@ data: frozenlake
 stages:
   value:
     config: value
+    # 4x the transitions of data.batch_size per IQL update: the greedy policy of the learned Q
+    # on the weak data succeeds 0.705 exactly on average (0.644 at the bench's 128), IQL's
+    # actor 0.621 (0.637) - benchmarks/diagnostics/value_check.py, docs/results.md
+    batch_size: 512
     params:
       # issue 16: a sparse goal-reaching task (the IQL paper's AntMaze settings: a high
       # expectile, beta 10) on rewards scaled by CORL's rule (x 100 here), and a critic that

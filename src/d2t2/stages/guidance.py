@@ -22,8 +22,8 @@ codebook entry of its own G_t (label ``guidance_code``), so training and evaluat
 the same finite set. The steering actor (:class:`d2t2.evaluation.policies.SteeringActor`) picks
 among the codes with probability >= ``min_prob`` by the critic's Q of the action each one makes
 the policy take (``select="q"``), or takes the most probable one (``select="argmax"``); with
-discrete actions it picks among the actions the policy gives >= ``action_min_prob``, and it
-overrides the policy's own pick only by more than ``q_margin`` of Q.
+discrete actions it picks among the actions the policy gives >= ``action_min_prob`` (0:
+every action), and it overrides the policy's own pick only by more than ``q_margin`` of Q.
 
 ``weighting="advantage"`` weights each step's loss by ``min(exp(adv_beta * A), adv_max)`` with
 A = Q(s_t, a_t) - V(s_t) from the value stage (label columns ``q_value``, ``value``),
