@@ -173,6 +173,10 @@ def test_the_policy_proposes_and_the_critic_picks_among_plausible_actions():
     # 0: every action is a candidate - the critic's greedy action, under the most probable code
     action, actor = _act(_Guidance([0.97, 0.02, 0.01], action_min_prob=0.0), q=[0.0, 1.0, 5.0])
     assert action == [2, 2] and actor.chosen.tolist() == [0, 0]
+    # a guidance stage saved before the setting existed: the greedy action only, as then
+    guidance = _Guidance([0.97, 0.02, 0.01], action_min_prob=0.0)
+    del guidance.hparams["action_min_prob"]
+    assert _act(guidance, q=[0.0, 1.0, 5.0])[0] == [0, 0]
 
 
 def test_the_critic_overrides_the_policys_own_pick_only_by_more_than_q_margin():

@@ -299,7 +299,8 @@ class SteeringActor(Actor):
         self.tokens = self.codes if latent is None else latent.encode(self.codes)
         self.valid = guidance.code_valid.clone()
         self.min_prob = float(guidance.hparams.min_prob)
-        self.action_min_prob = float(guidance.hparams.get("action_min_prob", 0.0))
+        # a bundle from before the setting: the policy's greedy action, as its actor took
+        self.action_min_prob = float(guidance.hparams.get("action_min_prob", 1.0))
         self.select = guidance.hparams.select
         self.q_margin = float(guidance.hparams.get("q_margin", 0.0))
         #: the chosen code's index per row at the last step (diagnostics)
@@ -341,7 +342,7 @@ class SteeringActor(Actor):
         if self.discrete:
             actions, q = self._plausible_actions(window, *states, bonus)
         else:
-            actions = self.policy.predict_action(window)  # (M,) or (M, A)
+            actions = self.policy.predict_action(window)  # (M, A)
             q = self.value.q_value(states[0], actions, *states[1:]) + bonus  # (M,)
         # ties (several codes that make the same action) go to the more probable code
         table = torch.full((B, C), float("-inf"))
