@@ -7,10 +7,10 @@
 Loads, for seeds 0-4, the bundles ``benchmarks/methods.py`` trained for TASK / CONDITION and
 each of METHODS (comma-separated, as the bench names them) from the stage cache under
 ``$D2T2_HOME`` (default /tmp/d2t2-bench; it refuses to train: run the bench first), evaluates
-each on EPISODES (default 1000) fresh episodes (evaluation seeds from SEED + EPISODES x the run's
-seed; default SEED 50000, away from the bench's 10000-14099), and prints the success rate per seed, mean +- standard error per
-method and, for two methods, the paired differences (second minus first). DT(t) (a grid of
-targets) is not supported.
+each on EPISODES (default 1000) fresh episodes (evaluation seeds from SEED + EPISODES x the
+run's seed; default SEED 50000, away from the bench's 10000-14099), and prints the success rate
+per seed, mean +- standard error per method and, for two methods, the paired differences
+(second minus first). DT(t) (a grid of targets) is not supported.
 """
 
 import sys

@@ -7,10 +7,10 @@
 #   and ours bumped into walls until time ran out on some seeds.
 # - action_min_prob 0: every action is a candidate for the critic. Every FrozenLake recipe's
 #   behaviour is epsilon-greedy (epsilon 0.4, mixture 0.1), so the data tries every action
-#   wherever it goes often and the critic is trained on all of them; a threshold on the guided policy's
-#   probabilities under a candidate code - where the action is nearly determined by the target -
-#   only hid the critic's best action (weak data: 0.622 at 0.05 against 0.672 at ~0, the same
-#   stages; docs/methods.md, "Ties and the support on FrozenLake").
+#   wherever it goes often and the critic is trained on all of them; a threshold on the guided
+#   policy's probabilities under a candidate code - where the action is nearly determined by the
+#   target - only hid the critic's best action (weak data: 0.622 at 0.05 against 0.672 at ~0,
+#   the same stages; docs/methods.md, "Ties and the support on FrozenLake").
 extends: frozenlake
 method: d2t2-steer-n
 stages:
