@@ -8,7 +8,8 @@ FrozenLake").
 For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
 ``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION with the bench
 budget, then evaluates the *same* bundle on that script's evaluation episodes once per setting
-``q_margin:action_min_prob`` (the steering actor's, docs/methods.md) and prints the success rate
+``q_margin:action_min_prob[:min_prob]`` (the steering actor's, docs/methods.md; ``min_prob``
+defaults to the bundle's) and prints the success rate
 (PointMaze: the normalised score; Tailgate and gambling: the mean return) per seed and the
 mean over seeds. The settings are applied at evaluation only,
 so the policy and g_zeta are the same for every setting; the method's config values are what the
@@ -36,13 +37,15 @@ SCORE = {"pointmaze": "normalized_score_mean", "tailgate": "return_mean", "gambl
 
 
 @contextmanager
-def actor_settings(q_margin: float, action_min_prob: float):
+def actor_settings(q_margin: float, action_min_prob: float, min_prob: float | None = None):
     """Every SteeringActor built inside takes these settings instead of its bundle's."""
     build = policies.SteeringActor.__init__
 
     def patched(self, *args, **kwargs):
         build(self, *args, **kwargs)
         self.q_margin, self.action_min_prob = q_margin, action_min_prob
+        if min_prob is not None:
+            self.min_prob = min_prob
 
     policies.SteeringActor.__init__ = patched
     try:
@@ -67,15 +70,15 @@ def main() -> None:
             experiment, {**base, **extra}, progress=False, evaluate=False, register=False
         )
         rows[seed] = {}
-        for q_margin, action_min_prob in settings:
-            with actor_settings(q_margin, action_min_prob):
+        for setting in settings:
+            with actor_settings(*setting):
                 metrics = methods.evaluate_combo(result.bundle_path, task, seed).metrics
-            rows[seed][f"{q_margin:g} / {action_min_prob:g}"] = round(
+            rows[seed][" / ".join(f"{x:g}" for x in setting)] = round(
                 metrics[SCORE.get(task, "success_rate")], 3
             )
         print(f"{task} {condition} seed {seed}: {rows[seed]}", flush=True)
     columns = list(next(iter(rows.values())))
-    print("q_margin / action_min_prob | " + " | ".join(columns))
+    print("q_margin / action_min_prob[ / min_prob] | " + " | ".join(columns))
     means = [sum(rows[s][c] for s in rows) / len(rows) for c in columns]
     print(f"mean over {len(rows)} seeds | " + " | ".join(f"{m:.3f}" for m in means))
 
