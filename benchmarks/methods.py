@@ -87,6 +87,10 @@ FROZENLAKE_VALUE = {"stages.value.trainer.max_steps": 5000}
 #: episodes, at 10000 in 0-9% (seeds 0-1; docs/results.md, Tailgate)
 TAILGATE_VALUE = {"stages.value.trainer.max_steps": 10000}
 
+#: PointMaze's likewise: at 2000 updates IQL's actor scores 53 on umaze (BC 81), at 10000 96
+#: (5 seeds; docs/results.md, PointMaze)
+POINTMAZE_VALUE = {"stages.value.trainer.max_steps": 10000}
+
 TASKS = {
     "frozenlake": {
         "experiment": "frozenlake",
@@ -155,7 +159,8 @@ TASKS = {
         "conditions": ["umaze", "medium", "large"],
         # the env is not derived from the data's maze: name it (docs/results.md)
         "extra": lambda c: {
-            "env.id": f"PointMaze_{ {'umaze': 'UMaze', 'medium': 'Medium', 'large': 'Large'}[c] }-v3"
+            "env.id": f"PointMaze_{ {'umaze': 'UMaze', 'medium': 'Medium', 'large': 'Large'}[c] }-v3",
+            **POINTMAZE_VALUE,
         },
         "episodes": 50,
         "num_envs": 25,

@@ -11,6 +11,10 @@ stages:
     params:
       expectile: 0.9
       beta: 10.0
+    trainer:
+      # issue 16: at 2000 IQL updates (the bench's budget until Dec 18) IQL's own actor scored
+      # 53 against BC's 81 on umaze; at 10000, 96 (docs/results.md, PointMaze)
+      max_steps: 10000
   guidance:
     config: guidance
   latent:
