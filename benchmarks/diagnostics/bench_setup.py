@@ -25,3 +25,16 @@ def bench_methods():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+#: what each task's table in docs/results.md reports first; FrozenLake's tasks the success rate
+SCORES = {
+    "pointmaze": "normalized_score_mean",
+    "tailgate": "return_mean",
+    "gambling": "return_mean",
+}
+
+
+def headline_score(task: str) -> str:
+    """The metric the diagnostics print for ``task`` (a key of the evaluation's metrics)."""
+    return SCORES.get(task, "success_rate")

@@ -18,7 +18,7 @@ minus first). DT(t) (a grid of targets) is not supported.
 import argparse
 import sys
 
-from bench_setup import bench_methods, use_bench_home
+from bench_setup import bench_methods, headline_score, use_bench_home
 
 use_bench_home()
 methods = bench_methods()
@@ -27,9 +27,6 @@ import numpy as np  # noqa: E402
 
 from d2t2.evaluation import evaluate_bundle  # noqa: E402
 from d2t2.pipeline import run_pipeline  # noqa: E402
-
-#: what each task's table reports first (docs/results.md)
-SCORE = {"pointmaze": "normalized_score_mean", "tailgate": "return_mean", "gambling": "return_mean"}
 
 
 def mean_se(values) -> str:
@@ -59,7 +56,7 @@ def main() -> None:
     task, names = args.task, args.methods.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     overrides = dict(kv.split("=", 1) for kv in args.set)
-    score = SCORE.get(task, "success_rate")
+    score = headline_score(task)
     spec = methods.TASKS[task]
     scores = {}
     for name in names:

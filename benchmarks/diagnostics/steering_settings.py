@@ -24,16 +24,13 @@ state).
 import sys
 from contextlib import contextmanager
 
-from bench_setup import bench_methods, use_bench_home
+from bench_setup import bench_methods, headline_score, use_bench_home
 
 use_bench_home()
 methods = bench_methods()
 
 from d2t2.evaluation import policies  # noqa: E402
 from d2t2.pipeline import run_pipeline  # noqa: E402
-
-#: what each task's table reports first (docs/results.md)
-SCORE = {"pointmaze": "normalized_score_mean", "tailgate": "return_mean", "gambling": "return_mean"}
 
 
 @contextmanager
@@ -74,7 +71,7 @@ def main() -> None:
             with actor_settings(*setting):
                 metrics = methods.evaluate_combo(result.bundle_path, task, seed).metrics
             rows[seed][" / ".join(f"{x:g}" for x in setting)] = round(
-                metrics[SCORE.get(task, "success_rate")], 3
+                metrics[headline_score(task)], 3
             )
         print(f"{task} {condition} seed {seed}: {rows[seed]}", flush=True)
     columns = list(next(iter(rows.values())))
