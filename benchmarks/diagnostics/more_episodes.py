@@ -31,6 +31,8 @@ from d2t2.pipeline import run_pipeline  # noqa: E402
 
 def mean_se(values) -> str:
     v = np.asarray(values)
+    if len(v) < 2:  # one seed has no spread to report
+        return f"{v.mean():.3f}"
     return f"{v.mean():.3f} ± {v.std(ddof=1) / len(v) ** 0.5:.3f}"
 
 
