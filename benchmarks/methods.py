@@ -87,8 +87,8 @@ FROZENLAKE_VALUE = {"stages.value.trainer.max_steps": 5000}
 #: episodes, at 10000 in 0-9% (seeds 0-1; docs/results.md, Tailgate)
 TAILGATE_VALUE = {"stages.value.trainer.max_steps": 10000}
 
-#: PointMaze's likewise: at 2000 updates IQL's actor scores 53 on umaze (BC 81), at 10000 96
-#: (5 seeds; docs/results.md, PointMaze)
+#: PointMaze's likewise: at 2000 updates IQL's actor scores 62 on umaze (BC 84), at 10000 99.7
+#: (normalised, ten seeds; docs/results.md, PointMaze)
 POINTMAZE_VALUE = {"stages.value.trainer.max_steps": 10000}
 
 TASKS = {

@@ -13,7 +13,7 @@ stages:
       beta: 10.0
     trainer:
       # issue 16: at 2000 IQL updates (the bench's budget until Dec 18) IQL's own actor scored
-      # 53 against BC's 81 on umaze; at 10000, 96 (docs/results.md, PointMaze)
+      # 62 against BC's 84 on umaze (ten seeds); at 10000, 99.7 (docs/results.md, PointMaze)
       max_steps: 10000
   guidance:
     config: guidance
