@@ -1,7 +1,7 @@
 """Every method side by side on the same data and seeds (issue 9; docs/results.md).
 
     python benchmarks/methods.py run TASK [--conditions ...] [--seeds 0,1,2,3,4] [--workers 2]
-    python benchmarks/methods.py report TASK
+    python benchmarks/methods.py report TASK [--paired METHOD]
 
 ``run`` trains and evaluates, for every condition of TASK (FrozenLake's p, Tailgate's d_mark,
 PointMaze's maze) and every seed, each method on *one* dataset made with that seed: BC, DT
@@ -17,7 +17,8 @@ continues where it stopped.
 
 ``report`` reads those files and writes the table (mean +- s.e. over seeds of each seed's mean,
 next to the data's own quality and, on FrozenLake, the exact optimum), a plot
-``docs/results_TASK.png`` and ``benchmarks/results/methods_TASK.json``.
+``docs/results_TASK.png`` and ``benchmarks/results/methods_TASK.json``; ``--paired METHOD`` adds
+METHOD minus every other method, seed by seed (mean +- s.e. of the differences).
 
 Budgets are the ``bench`` profile below, a fraction of the experiments' defaults so that the
 whole matrix fits a 2-core machine in about an hour per task; docs/results.md says so next to
@@ -483,11 +484,44 @@ def cmd_report(args) -> None:
                 greedy = cell["data"].get("greedy_pct_optimal")
                 line.append(fmt(greedy) if greedy else "-")
             print("| " + " | ".join(line) + " |")
+    if args.paired:
+        print_paired(args.task, args.paired, rows, conditions, methods)
     print()
     out = RESULTS / f"methods_{args.task}.json"
     out.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}")
     plot(args.task, summary, conditions, methods)
+
+
+def print_paired(task: str, ours: str, rows: list, conditions: list[str], methods: list[str]):
+    """``ours`` minus every other method, seed by seed on the seeds both ran: mean +- s.e. of
+    the differences and the number of seeds where ``ours`` is above, per condition and metric."""
+    from d2t2.evaluation.metrics import mean_se
+
+    if ours not in methods:
+        sys.exit(f"--paired {ours}: not in these results (methods: {', '.join(methods)})")
+    others = [m for m in methods if m != ours]
+    for metric in TASKS[task]["metrics"]:
+        print(f"\n### {task}: {metric}, {ours} minus each method (paired over seeds)\n")
+        print("| " + " | ".join([TASKS[task]["title"], *others]) + " |")
+        print("|" + "---|" * (len(others) + 1))
+        for c in conditions:
+            line = [c]
+            for m in others:
+                diffs = [
+                    r["methods"][ours]["metrics"][metric] - r["methods"][m]["metrics"][metric]
+                    for r in rows
+                    if r["condition"] == c
+                    and metric in r["methods"].get(ours, {}).get("metrics", {})
+                    and metric in r["methods"].get(m, {}).get("metrics", {})
+                ]
+                if diffs:
+                    mean, se = mean_se(diffs)
+                    above = sum(d > 0 for d in diffs)
+                    line.append(f"{mean:+.3g} ± {se:.2g} ({above} of {len(diffs)} above)")
+                else:
+                    line.append("-")
+            print("| " + " | ".join(line) + " |")
 
 
 def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) -> None:
@@ -577,6 +611,11 @@ def main() -> None:
     report = sub.add_parser("report", help="tables, plot and JSON from the results")
     report.add_argument("task", choices=sorted(TASKS))
     report.add_argument("--home", default="/tmp/d2t2-bench", help="where `run` made the datasets")
+    report.add_argument(
+        "--paired",
+        metavar="METHOD",
+        help="also print METHOD minus every other method, paired seed by seed",
+    )
     args = parser.parse_args()
     (cmd_run if args.command == "run" else cmd_report)(args)
 
