@@ -54,7 +54,7 @@ def write_combo(module, condition, seed, successes):
 def test_report_gives_mean_and_standard_error_over_seeds(methods, tmp_path, capsys):
     for seed, (bc, iql) in enumerate([(0.5, 0.7), (0.7, 0.8), (0.6, 0.9)]):
         write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
-    methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path)))
+    methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None))
     summary = json.loads((tmp_path / "results" / "methods_frozenlake.json").read_text())
     cell = summary["conditions"]["0.6"]
     assert cell["seeds"] == [0, 1, 2]
@@ -67,9 +67,23 @@ def test_report_gives_mean_and_standard_error_over_seeds(methods, tmp_path, caps
     assert (tmp_path / "docs" / "results_frozenlake.png").stat().st_size > 0
 
 
+def test_report_pairs_a_method_with_every_other_seed_by_seed(methods, tmp_path, capsys):
+    # IQL - BC per seed: +0.2, +0.1, +0.3; seed 3 has no IQL row and is left out of the pairs
+    for seed, rates in enumerate(
+        [{"BC": 0.5, "IQL": 0.7}, {"BC": 0.7, "IQL": 0.8}, {"BC": 0.6, "IQL": 0.9}, {"BC": 0.1}]
+    ):
+        write_combo(methods, "0.6", seed, rates)
+    methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="IQL"))
+    out = capsys.readouterr().out
+    assert "success_rate, IQL minus each method (paired over seeds)" in out
+    assert "| 0.6 | +0.2 ± 0.058 (3 of 3 above) |" in out
+    with pytest.raises(SystemExit, match="--paired VDT: not in these results"):
+        methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="VDT"))
+
+
 def test_report_without_results_says_what_to_run(methods, tmp_path):
     with pytest.raises(SystemExit, match="run frozenlake"):
-        methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path)))
+        methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None))
 
 
 def test_update_replaces_the_rerun_methods_rows_and_keeps_the_others(methods):
