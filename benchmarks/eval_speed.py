@@ -33,12 +33,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 TASKS = {
     # env id: (obs_dim, act_dim, return_scale, rtg target, max_timestep)
@@ -70,6 +73,7 @@ MODES = ("window", "cache")
 
 
 def time_ours(policy, env_id, episodes, num_envs, target, mode):
+    from d2t2.conditioning import Token
     from d2t2.evaluation.policies import TransformerActor
     from d2t2.evaluation.rollout import (
         ActionAdapter,
@@ -84,7 +88,7 @@ def time_ours(policy, env_id, episodes, num_envs, target, mode):
     space = envs.single_observation_space
     obs_dim = int(np.prod(space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
-    actor = TransformerActor(policy, num_envs, rtg_target=target, mode=mode)
+    actor = TransformerActor(policy, Token("rtg", {}), num_envs, rtg_target=target, mode=mode)
     start = time.perf_counter()
     records = run_episodes(
         envs,
@@ -99,14 +103,19 @@ def time_ours(policy, env_id, episodes, num_envs, target, mode):
     return elapsed, sum(r.length for r in records)
 
 
-def time_env_only(env_id, episodes, num_envs):
-    """The same schedule as the engine (DISABLED autoreset, per-episode seeds), zero actions."""
+def time_env_only(env_id, episodes, num_envs, kwargs=None, seed=0):
+    """The same schedule as the engine (DISABLED autoreset, per-episode seeds), a fixed action
+    (zeros; discrete: action 0)."""
     from d2t2.evaluation.rollout import episode_seed, make_env_fn, make_vector_env
 
-    envs = make_vector_env(make_env_fn(env_id, {}, None), num_envs)
-    action = np.zeros((num_envs, *envs.single_action_space.shape), dtype=np.float32)
+    envs = make_vector_env(make_env_fn(env_id, kwargs or {}, None), num_envs)
+    space = envs.single_action_space
+    if isinstance(space, gym.spaces.Discrete):
+        action = np.zeros(num_envs, dtype=np.int64)
+    else:
+        action = np.zeros((num_envs, *space.shape), dtype=np.float32)
     start = time.perf_counter()
-    envs.reset(seed=[episode_seed(0, i) for i in range(num_envs)])
+    envs.reset(seed=[episode_seed(seed, i) for i in range(num_envs)])
     started, finished, steps = num_envs, 0, 0
     active = np.ones(num_envs, dtype=bool)
     while finished < episodes:
@@ -118,7 +127,7 @@ def time_env_only(env_id, episodes, num_envs):
             seeds = [None] * num_envs
             for i in np.flatnonzero(done):
                 active[i] = started < episodes
-                seeds[i] = episode_seed(0, started if active[i] else i)
+                seeds[i] = episode_seed(seed, started if active[i] else i)
                 started += int(active[i])
             envs.reset(seed=seeds, options={"reset_mask": done})
     elapsed = time.perf_counter() - start
@@ -225,6 +234,57 @@ def bench_task(env_id, args) -> list[dict]:
     return rows
 
 
+#: the quick start's task and Tailgate: BC's actor against ours at each experiment's defaults
+ACTOR_TASKS = ("frozenlake", "tailgate")
+
+
+def bench_actors(args) -> list[dict]:
+    """BC's actor and ours (the steering actor: every candidate code of every env in one policy
+    forward, every proposed action in one critic forward) per env step, at the experiments'
+    default model sizes, against the env-only floor of the same episodes. The bundles come from
+    ``--smoke`` runs (4 updates per stage: the sizes are the defaults, the weights untrained),
+    so the episodes differ between the two actors: compare per env step."""
+    from d2t2.evaluation import evaluate_bundle
+    from d2t2.evaluation.rollout import one_thread
+    from d2t2.pipeline import run_pipeline
+    from profile_run import fresh_home
+
+    rows = []
+    with fresh_home(), one_thread():
+        for task in args.actor_tasks:
+            row = {"task": task, "episodes": args.actor_episodes, "num_envs": args.actor_envs}
+            for method in ("bc", "d2t2-steer-n"):
+                result = run_pipeline(
+                    f"{task}-{method}", smoke=True, progress=False, evaluate=False, register=False
+                )
+                env = result.config.env
+                evaluate_bundle(result.bundle_path, episodes=2, num_envs=2, progress=False)
+                start = time.perf_counter()
+                evaluation = evaluate_bundle(
+                    result.bundle_path,
+                    episodes=args.actor_episodes,
+                    num_envs=args.actor_envs,
+                    seed=1,
+                    progress=False,
+                )
+                seconds = time.perf_counter() - start
+                steps = int(round(evaluation.metrics["length_mean"] * args.actor_episodes))
+                env_s, env_steps = time_env_only(
+                    env.id, args.actor_episodes, args.actor_envs, env.kwargs, seed=1
+                )
+                row[method] = {
+                    "us_per_step": 1e6 * seconds / steps,
+                    "env_only_us_per_step": 1e6 * env_s / env_steps,
+                    "actor_us_per_step": 1e6 * (seconds / steps - env_s / env_steps),
+                    "steps": steps,
+                }
+            bc, ours = row["bc"], row["d2t2-steer-n"]
+            row["ours_over_bc"] = ours["us_per_step"] / bc["us_per_step"]
+            row["ours_over_bc_actor_only"] = ours["actor_us_per_step"] / bc["actor_us_per_step"]
+            rows.append(row)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=100)
@@ -237,13 +297,28 @@ def main() -> None:
     parser.add_argument("--context", type=int, default=20)
     parser.add_argument("--naive-episodes", type=int, default=None)
     parser.add_argument("--tasks", default=",".join(TASKS))
+    parser.add_argument(
+        "--actor-tasks",
+        type=lambda text: [t for t in text.split(",") if t],
+        default=list(ACTOR_TASKS),
+        help="tasks whose default BC and ours actors are compared (empty: none)",
+    )
+    parser.add_argument("--actor-episodes", type=int, default=100)
+    parser.add_argument("--actor-envs", type=int, default=10)
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results/eval_speed.json")
+    parser.add_argument("--out", default=None, help="default benchmarks/results/eval_speed.json")
+    parser.add_argument("--quick", action="store_true", help="seconds: a few tiny episodes")
     args = parser.parse_args()
+    if args.quick:
+        args.episodes, args.num_envs, args.naive_episodes, args.context = 4, [2], 2, 4
+        args.tasks, args.actor_tasks = "d2t2/Tailgate-v0", ["tailgate"]
+        args.actor_episodes, args.actor_envs = 4, 2
 
     import d2t2  # noqa: F401  (registers the d2t2/ environments)
 
+    torch.set_flush_denormal(True)
     rows = [row for env_id in args.tasks.split(",") for row in bench_task(env_id, args)]
+    actors = bench_actors(args) if args.actor_tasks else []
     print(
         f"{'env':<18} {'envs':>5} {'mode':>7} {'steps':>7} {'us/step':>9} {'env-only':>9} "
         f"{'naive':>9} {'speedup':>8} {'overhead':>9}"
@@ -258,6 +333,21 @@ def main() -> None:
                 f"{r[f'overhead_vs_env_only_{mode}']:>8.2f}x"
             )
     print("* the default mode (auto) for this policy")
+    if actors:
+        print(
+            f"\nactors at the experiments' defaults ({args.actor_episodes} episodes, "
+            f"{args.actor_envs} envs): us per env step, whole rollout / env only / actor only"
+        )
+        for r in actors:
+            cells = ", ".join(
+                f"{m} {r[m]['us_per_step']:.0f} / {r[m]['env_only_us_per_step']:.0f} / "
+                f"{r[m]['actor_us_per_step']:.0f}"
+                for m in ("bc", "d2t2-steer-n")
+            )
+            print(
+                f"  {r['task']}: {cells}; ours / BC {r['ours_over_bc']:.2f}x "
+                f"(actor only {r['ours_over_bc_actor_only']:.2f}x)"
+            )
     # Headline: the first task (Hopper) with the largest batch of sub-envs.
     head = max((r for r in rows if r["env"] == rows[0]["env"]), key=lambda r: r["num_envs"])
     result = {
@@ -271,14 +361,16 @@ def main() -> None:
             for mode in MODES
         },
         "tasks": rows,
+        "actors": actors,
         "torch": torch.__version__,
         "torch_threads": 1,
         "machine": platform.machine(),
         "date": time.strftime("%Y-%m-%d"),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.out or not args.quick:
+        out = Path(args.out or "benchmarks/results/eval_speed.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
     if args.json:
         print(json.dumps(result))
 

@@ -20,9 +20,12 @@ next to the data's own quality and, on FrozenLake, the exact optimum), a plot
 ``docs/results_TASK.png`` and ``benchmarks/results/methods_TASK.json``; ``--paired METHOD`` adds
 METHOD minus every other method, seed by seed (mean +- s.e. of the differences).
 
-Budgets are the ``bench`` profile below, a fraction of the experiments' defaults so that the
-whole matrix fits a 2-core machine in about an hour per task; docs/results.md says so next to
-every number.
+Every method runs as ``d2t2 run TASK-METHOD`` does, at the experiment's defaults: the bench
+changes only the seed, the condition (and the dataset it names: the weak and mixture recipes'
+settings, PointMaze's env) and the evaluation episodes. So every figure in docs/results.md is
+what a user's ``d2t2 run`` gets. ``--set KEY=VALUE`` screens a variant (with
+``D2T2_BENCH_RESULTS`` pointing elsewhere); ``--quick`` runs every method on one seed at
+``--smoke`` budgets in a temporary folder, in seconds (tests/test_benchmarks.py).
 """
 
 from __future__ import annotations
@@ -69,36 +72,13 @@ def experiment_of(task_experiment: str, method: str) -> tuple[str, dict]:
 #: DT(t)'s grid, as fractions of the dataset's top return (the best is reported).
 RTG_FRACTIONS = (0.25, 0.5, 0.75, 1.0, 1.25)
 
-SMALL_TRANSFORMER = {"n_embd": 32, "n_layer": 2, "n_head": 2, "lr": 0.001, "warmup_steps": 50}
-BENCH = {
-    "data.batch_size": 128,
-    "stages.value.trainer.max_steps": 2000,
-    "stages.guidance.trainer.max_steps": 500,
-    "stages.latent.trainer.max_steps": 300,
-    "stages.policy.trainer.max_steps": 500,
-    **{f"stages.policy.params.{k}": v for k, v in SMALL_TRANSFORMER.items()},
-    **{f"stages.guidance.params.{k}": v for k, v in SMALL_TRANSFORMER.items()},
-}
-
-#: FrozenLake's critic needs more than the bench's 2000 IQL updates to carry the goal's value
-#: back along the safe path (benchmarks/diagnostics/value_check.py; docs/results.md)
-FROZENLAKE_VALUE = {"stages.value.trainer.max_steps": 5000}
-
-#: Tailgate's critic likewise: at 2000 updates IQL's actor crashes in ~50% of the d_mark-30
-#: episodes, at 10000 in 0-9% (seeds 0-1; docs/results.md, Tailgate)
-TAILGATE_VALUE = {"stages.value.trainer.max_steps": 10000}
-
-#: PointMaze's likewise: at 2000 updates IQL's actor scores 62 on umaze (BC 84), at 10000 99.7
-#: (normalised, ten seeds; docs/results.md, PointMaze)
-POINTMAZE_VALUE = {"stages.value.trainer.max_steps": 10000}
-
 TASKS = {
     "frozenlake": {
         "experiment": "frozenlake",
         "key": "data.recipe_params.p",
         "title": "p (intended-move probability)",
         "conditions": ["0.33", "0.5", "0.6", "0.7", "0.8", "1.0"],
-        "extra": lambda c: {**FROZENLAKE_VALUE},
+        "extra": lambda c: {},
         "episodes": 100,
         "num_envs": 10,
         "metrics": ("return_mean", "success_rate", "pct_optimal"),
@@ -110,7 +90,7 @@ TASKS = {
         "key": "data.recipe_params.p",
         "title": "p (intended-move probability), Q-learning 20 sweeps",
         "conditions": ["0.6", "0.8"],
-        "extra": lambda c: {"data.recipe_params.q_sweeps": 20, **FROZENLAKE_VALUE},
+        "extra": lambda c: {"data.recipe_params.q_sweeps": 20},
         "episodes": 100,
         "num_envs": 10,
         "metrics": ("return_mean", "success_rate", "pct_optimal"),
@@ -123,7 +103,6 @@ TASKS = {
         "title": "p (intended-move probability), mixture of a risky and a good policy",
         "conditions": ["0.6"],
         "extra": lambda c: {
-            **FROZENLAKE_VALUE,
             "data.recipe_params.behaviour": "mixture",
             "data.recipe_params.epsilon": 0.1,
             "data.episodes": 2000,
@@ -148,7 +127,7 @@ TASKS = {
         "key": "data.recipe_params.d_mark",
         "title": "d_mark (m)",
         "conditions": ["30", "40", "50"],
-        "extra": lambda c: {**TAILGATE_VALUE},
+        "extra": lambda c: {},
         "episodes": 100,
         "num_envs": 10,
         "metrics": ("return_mean", "crash_rate"),
@@ -161,7 +140,6 @@ TASKS = {
         # the env is not derived from the data's maze: name it (docs/results.md)
         "extra": lambda c: {
             "env.id": f"PointMaze_{ {'umaze': 'UMaze', 'medium': 'Medium', 'large': 'Large'}[c] }-v3",
-            **POINTMAZE_VALUE,
         },
         "episodes": 50,
         "num_envs": 25,
@@ -190,24 +168,25 @@ def backfill_recipe(row: dict, home: Path) -> dict:
     the row's config names (the same id the pipeline made it under)."""
     if "recipe" in row:
         return row["recipe"]
+    overrides = row.get("overrides", row.get("budget", {}))
     os.environ.setdefault("MINARI_DATASETS_PATH", str(home / "minari"))
     from d2t2.config import load_experiment
     from d2t2.pipeline import recipe_dataset_id
 
     experiment = TASKS[row["task"]]["experiment"]
-    data = load_experiment(f"{experiment}-bc", row["budget"]).data
+    data = load_experiment(f"{experiment}-bc", overrides).data
     try:
         return recipe_facts(recipe_dataset_id(data))
     except Exception:  # the dataset is not under this home: no recipe facts for the row
         return {}
 
 
-def combo_budget(task: str, condition: str, seed: int, overrides: dict) -> dict:
-    """The pipeline overrides of every method on (condition, seed): the bench budget, the task's
-    condition and extras, the seeds, then ``overrides``."""
+def combo_overrides(task: str, condition: str, seed: int, overrides: dict) -> dict:
+    """What the bench changes in every method's ``TASK-METHOD`` experiment on (condition, seed):
+    the condition (and the dataset it names), the seeds, then ``overrides`` (``--set``, for
+    screening; none in the tables)."""
     spec = TASKS[task]
     return {
-        **BENCH,
         spec["key"]: condition,
         **spec["extra"](condition),
         "seed": seed,
@@ -216,15 +195,16 @@ def combo_budget(task: str, condition: str, seed: int, overrides: dict) -> dict:
     }
 
 
-def evaluate_combo(bundle_path, task: str, seed: int, **kwargs):
-    """``bundle_path`` on the task's evaluation episodes of ``seed`` (the same for every method)."""
+def evaluate_combo(bundle_path, task: str, seed: int, quick: bool = False, **kwargs):
+    """``bundle_path`` on the task's evaluation episodes of ``seed`` (the same for every
+    method); ``quick``: two of them."""
     from d2t2.evaluation import evaluate_bundle
 
     spec = TASKS[task]
     return evaluate_bundle(
         bundle_path,
-        episodes=spec["episodes"],
-        num_envs=spec["num_envs"],
+        episodes=2 if quick else spec["episodes"],
+        num_envs=2 if quick else spec["num_envs"],
         seed=10_000 + 1000 * seed,
         progress=False,
         **kwargs,
@@ -239,10 +219,12 @@ def run_combo(
     home: str,
     overrides: dict,
     update: bool = False,
+    quick: bool = False,
 ) -> dict:
     """All methods on the dataset of (condition, seed); one JSON file. ``overrides`` (``--set``)
-    apply to every method after the bench budget. ``update``: replace only these methods' rows
-    of the existing file, whose budget must be this one."""
+    apply to every method over its experiment's defaults. ``update``: replace only these
+    methods' rows of the existing file, whose overrides must be these. ``quick``: ``--smoke``
+    budgets and two evaluation episodes."""
     os.environ["D2T2_HOME"] = home
     os.environ.setdefault("MINARI_DATASETS_PATH", str(Path(home) / "minari"))
     os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{Path(home) / 'mlflow.db'}")
@@ -250,14 +232,16 @@ def run_combo(
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
+    from d2t2.config.load import to_dict
     from d2t2.data.info import summarize
     from d2t2.data.sources import load_trajectories
-    from d2t2.home import atomic_write_text
+    from d2t2.home import atomic_write_text, config_hash
     from d2t2.pipeline import run_pipeline
 
     spec = TASKS[task]
-    base = combo_budget(task, condition, seed, overrides)
-    out: dict = {"task": task, "condition": condition, "seed": seed, "budget": base}
+    base = combo_overrides(task, condition, seed, overrides)
+    out: dict = {"task": task, "condition": condition, "seed": seed, "overrides": base}
+    out["code"] = code_version()
     out["methods"] = {}
     data_summary = None
     for label in methods:
@@ -267,6 +251,7 @@ def run_combo(
         result = run_pipeline(
             experiment,
             {**base, **extra},
+            smoke=quick,
             progress=False,
             evaluate=False,
             register=False,
@@ -292,12 +277,15 @@ def run_combo(
         if evaluation == "grid":
             top = data_summary["return_max"]
             grid = [round(f * top, 6) for f in RTG_FRACTIONS]
-        evaluated = evaluate_combo(result.bundle_path, task, seed, rtg_grid=grid)
+        evaluated = evaluate_combo(result.bundle_path, task, seed, quick, rtg_grid=grid)
         if task == "gambling":
             evaluated.metrics.update(gambling_decisions(evaluated.traces, condition))
         out["methods"][label] = {
             "metrics": evaluated.metrics,
             "grid": evaluated.grid,
+            "experiment": experiment,
+            # the resolved config it ran with (its defaults may change between runs)
+            "config_digest": config_hash(to_dict(result.config)),
             "stages_trained": [n for n, r in result.stages.items() if not r.cached],
             "train_s": trained,
             "eval_s": time.perf_counter() - started - trained,
@@ -313,11 +301,24 @@ def run_combo(
 def merged_rows(path: Path, out: dict) -> dict:
     """The method rows of the file at ``path`` with ``out``'s replacing theirs (``--update``)."""
     old = json.loads(path.read_text())
-    if json.loads(json.dumps(old["budget"], default=float)) != json.loads(
-        json.dumps(out["budget"], default=float)
+    before = old.get("overrides", old.get("budget"))
+    if json.loads(json.dumps(before, default=float)) != json.loads(
+        json.dumps(out["overrides"], default=float)
     ):
-        raise ValueError(f"{path}: made with another budget; rerun every method with --fresh")
+        raise ValueError(f"{path}: made with other overrides; rerun every method with --fresh")
     return {**old["methods"], **out["methods"]}
+
+
+def code_version() -> str:
+    """The checkout's commit (``+dirty`` with uncommitted changes), for the result files."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True)
+        return done.stdout.strip() if done.returncode == 0 else ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    return commit + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def gambling_decisions(traces, state: str, steps: int = 3) -> dict:
@@ -357,9 +358,17 @@ def parse_sets(pairs: list[str]) -> dict:
 
 
 def cmd_run(args) -> None:
+    global RESULTS
     spec = TASKS[args.task]
     conditions = args.conditions.split(",") if args.conditions else spec["conditions"]
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.quick:  # one (condition, seed) at smoke budgets, in a folder of its own
+        import tempfile
+
+        conditions, seeds, args.workers = conditions[:1], seeds[:1], 1
+        args.home = tempfile.mkdtemp(prefix="d2t2-bench-quick-")
+        if "D2T2_BENCH_RESULTS" not in os.environ:
+            RESULTS = Path(args.home) / "results"
     methods = args.methods.split(",") if args.methods else list(METHODS)
     overrides = parse_sets(args.set)
     unknown = sorted(set(methods) - set(METHODS))
@@ -385,6 +394,7 @@ def cmd_run(args) -> None:
                 str(Path(args.home).resolve()),
                 overrides,
                 args.update,
+                args.quick,
             ): (c, s)
             for c, s in todo
         }
@@ -574,7 +584,7 @@ def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) ->
         ax.set_ylabel(metric)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="center right", fontsize="small")
-    fig.suptitle(f"{task}: mean ± s.e. over seeds (bench budget; docs/results.md)")
+    fig.suptitle(f"{task}: mean ± s.e. over seeds (experiment defaults; docs/results.md)")
     fig.tight_layout(rect=(0, 0, 1 - 1.6 / (5.0 * len(shown) + 1.6), 1))
     # the default tables' plots live in docs/; a separate results folder keeps its own
     separate = "D2T2_BENCH_RESULTS" in os.environ
@@ -605,8 +615,14 @@ def main() -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="an override for every method after the bench budget (repeatable; for screening "
+        help="an override for every method over its experiment's defaults (repeatable; for screening "
         "a variant, with D2T2_BENCH_RESULTS pointing elsewhere)",
+    )
+    run.add_argument(
+        "--quick",
+        action="store_true",
+        help="seconds: the first condition and seed, --smoke budgets, 2 evaluation episodes, "
+        "in a temporary folder (results there too unless D2T2_BENCH_RESULTS is set)",
     )
     report = sub.add_parser("report", help="tables, plot and JSON from the results")
     report.add_argument("task", choices=sorted(TASKS))

@@ -69,8 +69,13 @@ def updates_per_s(context: int, sample: int, layers: int, bf16: bool, updates: i
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--updates", type=int, default=30)
-    parser.add_argument("--out", default="benchmarks/results/precision_probe.json")
+    parser.add_argument(
+        "--out", default=None, help="default benchmarks/results/precision_probe.json"
+    )
+    parser.add_argument("--quick", action="store_true", help="seconds: tiny sizes, nothing written")
     args = parser.parse_args()
+    if args.quick:
+        args.updates = 2
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     result = {
@@ -84,16 +89,17 @@ def main() -> None:
         f"mm 1024^3: fp32 {result['gemm_fp32_gflops']:.1f}, bf16 {result['gemm_bf16_gflops']:.1f} GFLOP/s"
     )
     print("| K | layers | sample steps | fp32 updates/s | bf16 updates/s |\n|---|---|---|---|---|")
-    for context, layers in ((10, 3), (5, 4)):
+    for context, layers in ((10, 3),) if args.quick else ((10, 3), (5, 4)):
         for sample in (context, layers * (context - 1) + 1 + context - 1):
             row = {"context": context, "layers": layers, "sample": sample}
             for name, bf16 in (("fp32", False), ("bf16", True)):
                 row[name] = updates_per_s(context, sample, layers, bf16, args.updates)
             result["rows"].append(row)
             print(f"| {context} | {layers} | {sample} | {row['fp32']:.1f} | {row['bf16']:.1f} |")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.out or not args.quick:
+        out = Path(args.out or "benchmarks/results/precision_probe.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -119,7 +119,7 @@ def rollout_threads(threads: int):
         rollout.one_thread = original
 
 
-def timed_run(experiment: str, overrides: dict) -> dict:
+def timed_run(experiment: str, overrides: dict, smoke: bool = False) -> dict:
     import lightning as L
 
     import d2t2.pipeline.dataset as dataset
@@ -134,7 +134,7 @@ def timed_run(experiment: str, overrides: dict) -> dict:
     try:
         with model_work_timers() as (model, loading):
             start = time.perf_counter()
-            result = run.run_pipeline(experiment, overrides, progress=False)
+            result = run.run_pipeline(experiment, overrides, smoke=smoke, progress=False)
             total = time.perf_counter() - start
     finally:
         timer.restore()
@@ -216,7 +216,12 @@ def main() -> None:
     parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", default=None, help="the JSON file (default: see above)")
+    parser.add_argument(
+        "--quick", action="store_true", help="seconds: a --smoke run on one thread, nothing written"
+    )
     args = parser.parse_args()
+    if args.quick:
+        args.threads = "1"
 
     import torch
 
@@ -234,7 +239,7 @@ def main() -> None:
         overrides = {**base, "torch_threads": threads}
         load = os.getloadavg()[0]
         with fresh_home(), rollout_threads(threads):
-            row = timed_run(args.experiment, overrides)
+            row = timed_run(args.experiment, overrides, smoke=args.quick)
         row["load_before"] = load
         out["runs"][str(threads)] = row
         print(f"threads {threads}: {row['total_s']:.1f} s (load {load:.2f})", flush=True)
@@ -252,10 +257,11 @@ def main() -> None:
         fits = sum(split.values())
         cells = ", ".join(f"{k} {v:.1f} s ({v / max(fits, 1e-9):.0%})" for k, v in split.items())
         print(f"  {t} thread(s): {cells}")
-    path = Path(args.out) if args.out else RESULTS / f"profile_{args.experiment}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {path}")
+    if args.out or not args.quick:
+        path = Path(args.out) if args.out else RESULTS / f"profile_{args.experiment}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2))
+        print(f"\nwrote {path}")
 
 
 if __name__ == "__main__":

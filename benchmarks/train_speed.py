@@ -42,6 +42,7 @@ timing: the CI machine kind has 2 cores that other jobs share.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
@@ -350,8 +351,18 @@ def main() -> None:
         help="d2t2's side (auto: bf16 where the hardware has it, d2t2.hardware)",
     )
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results/train_speed.json")
+    parser.add_argument("--out", default=None, help="default benchmarks/results/train_speed.json")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="seconds: a tiny model, 3 updates, one thread, nothing written (d3rlpy if installed)",
+    )
     args = parser.parse_args()
+    if args.quick:
+        args.steps, args.episode_length, args.context = 2000, 100, 4
+        args.embed, args.layers, args.updates, args.warmup, args.repeats = 16, 1, 3, 2, 1
+        args.threads = "1"
+        args.no_d3rlpy = args.no_d3rlpy or importlib.util.find_spec("d3rlpy") is None
 
     import logging
 
@@ -510,9 +521,10 @@ def main() -> None:
         f"analytic {', '.join(f'{k} {v / 1e6:.1f}M' for k, v in analytic.items())}; "
         f"load averages {loads[0]} -> {loads[-1]}"
     )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.out or not args.quick:
+        out = Path(args.out or "benchmarks/results/train_speed.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
     if args.json:
         print(json.dumps(result))
 

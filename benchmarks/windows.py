@@ -43,8 +43,11 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--batches", type=int, default=400)
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--out", default="benchmarks/results/windows.json")
+    parser.add_argument("--out", default=None, help="default benchmarks/results/windows.json")
+    parser.add_argument("--quick", action="store_true", help="seconds: tiny sizes, nothing written")
     args = parser.parse_args()
+    if args.quick:
+        args.steps, args.episode_length, args.batches = 20_000, 100, 20
 
     import gymnasium as gym
     import torch
@@ -116,9 +119,10 @@ def main() -> None:
     print(f"{'metric':<40}{'value':>16}")
     for key, value in result.items():
         print(f"{key:<40}{value:>16,.2f}" if isinstance(value, float) else f"{key:<40}{value:>16}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.out or not args.quick:
+        out = Path(args.out or "benchmarks/results/windows.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
     if args.json:
         print(json.dumps(result))
 

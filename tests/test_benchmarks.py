@@ -1,4 +1,5 @@
-"""benchmarks/methods.py's report: the figures docs/results.md quotes are computed right."""
+"""benchmarks/methods.py's report computes the figures docs/results.md quotes right, and every
+script under benchmarks/ runs in its ``--quick`` mode (so an API change cannot rot one unseen)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,9 @@ import argparse
 import importlib.util
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,7 +33,7 @@ def write_combo(module, condition, seed, successes):
         "task": "frozenlake",
         "condition": condition,
         "seed": seed,
-        "budget": {"data.recipe_params.p": condition},
+        "overrides": {"data.recipe_params.p": condition},
         "data": {"return_mean": 0.1, "success_rate": 0.1},
         "recipe": {"greedy_success": 0.7, "optimal_success": 0.8},
         "methods": {
@@ -90,11 +94,65 @@ def test_update_replaces_the_rerun_methods_rows_and_keeps_the_others(methods):
     write_combo(methods, "0.6", 0, {"BC": 0.5, "IQL": 0.7})
     path = methods.combo_path("frozenlake", "0.6", 0)
     old = json.loads(path.read_text())
-    rerun = {"budget": old["budget"], "methods": {"IQL": {"metrics": {"success_rate": 0.9}}}}
+    rerun = {"overrides": old["overrides"], "methods": {"IQL": {"metrics": {"success_rate": 0.9}}}}
     merged = methods.merged_rows(path, rerun)
     assert list(merged) == ["BC", "IQL"]
     assert merged["BC"] == old["methods"]["BC"]
     assert merged["IQL"]["metrics"]["success_rate"] == 0.9
-    # rows made with another budget are not comparable: refused
-    with pytest.raises(ValueError, match="another budget"):
-        methods.merged_rows(path, {**rerun, "budget": {"data.recipe_params.p": "0.8"}})
+    # rows made with other overrides are not comparable: refused
+    with pytest.raises(ValueError, match="other overrides"):
+        methods.merged_rows(path, {**rerun, "overrides": {"data.recipe_params.p": "0.8"}})
+
+
+# --- every benchmark runs ---------------------------------------------------------------------
+
+#: script -> (arguments, a line its output must hold); every script under benchmarks/ is here
+QUICK_RUNS = {
+    "eval_speed.py": ([], "ours / BC"),
+    "methods.py": (["run", "gambling"], "[1/1] choice s0"),
+    "precision_probe.py": ([], "| 10 | 3 |"),
+    "profile_run.py": (["gambling-bc"], "where the fits' time goes"),
+    "smoke_time.py": (["gambling-bc"], "gambling-bc ("),
+    "train_speed.py": ([], "d2t2 fit"),
+    "update_profile.py": ([], "| gambling-d2t2-steer-n | ValueStage |"),
+    "windows.py": ([], "windows_per_s"),
+    "diagnostics/gambling_thesis.py": (["choice", "0", "dt,iql"], "choice seed 0 iql"),
+    "diagnostics/more_episodes.py": (
+        ["gambling", "choice", "BC,IQL", "--seeds", "0", "--episodes", "4"],
+        "IQL - BC, paired",
+    ),
+    "diagnostics/steering_settings.py": (["gambling", "choice", "0", "0:0.1"], "mean over 1 seeds"),
+    "diagnostics/tailgate_iql.py": (["30", "0", "0.7"], "d_mark 30 seed 0 expectile 0.7"),
+    "diagnostics/value_check.py": (["frozenlake", "0.6", "0"], "| 0 |"),
+}
+#: modules the scripts import, not scripts
+NOT_SCRIPTS = {"diagnostics/bench_setup.py"}
+
+
+def test_every_benchmark_script_has_a_quick_run():
+    scripts = {str(p.relative_to(ROOT / "benchmarks")) for p in (ROOT / "benchmarks").rglob("*.py")}
+    assert scripts - NOT_SCRIPTS == set(QUICK_RUNS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", sorted(QUICK_RUNS))
+def test_benchmark_runs_in_its_quick_mode(script, tmp_path):
+    args, expected = QUICK_RUNS[script]
+    env = {
+        **os.environ,
+        "D2T2_HOME": str(tmp_path / "home"),
+        "MINARI_DATASETS_PATH": str(tmp_path / "minari"),
+        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}",
+        "D2T2_BENCH_RESULTS": str(tmp_path / "results"),
+        "D2T2_OFFLINE": "1",
+    }
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args, "--quick"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
+    assert expected in done.stdout, done.stdout[-2000:]

@@ -95,7 +95,7 @@ def test_the_old_gamma_key_is_refused_with_the_new_name(tmp_path, monkeypatch):
         "stages.guidance.params.context_length=3",
         "stages.policy.params.obs_dim=7",
         "stages.policy.params.conditioning=rtg",  # the method decides
-        "stages.value.params.max_updates=9",  # the value stage's budget rule
+        "stages.value.params.horizon=9",  # the evaluation env's time limit
     ],
 )
 def test_params_the_data_or_the_method_decide_are_refused(override):

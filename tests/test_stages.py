@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from pathlib import Path
 
@@ -242,13 +243,61 @@ def test_non_finite_loss_raises_and_keeps_last_checkpoint(name, tmp_path):
 # --- value stage --------------------------------------------------------------------------
 
 
-def test_value_stage_counts_agent_updates_not_optimizer_steps():
+def test_value_stage_makes_one_optimizer_step_per_iql_update():
     stage, store = _case("value-discrete")
-    stage.hparams.max_updates = 5
-    trainer = _trainer(max_epochs=10, limit_val_batches=0)
+    trainer = _trainer(max_steps=5, max_epochs=10, limit_val_batches=0)
     trainer.fit(stage, datamodule=datamodule(store, batches=4))
     assert int(stage.updates) == 5
-    assert trainer.global_step == 15  # Lightning counts each of the 3 optimiser steps
+    assert trainer.global_step == 5  # one Adam step over V, the twin Q and the actor
+
+
+def test_one_backward_over_the_three_losses_gives_the_sequential_iql_steps():
+    """V, Q and the actor each read only the parameters before the update and train their own
+    network, so one Adam over their summed losses makes CORL's three sequential steps, to
+    the bit (the value stage's docstring)."""
+    torch.manual_seed(0)
+    stage = ValueStage(OBS, ACT, False, hidden_dim=16, tau=0.1)
+    reference = copy.deepcopy(stage)
+    batch = transition_batch(_case("value-gaussian")[1])
+    for module in (stage, reference):
+        module.train()
+        module.set_normalization([0.0] * OBS, [1.0] * OBS)
+    # the stage's own update (one optimiser, one backward), outside a Trainer
+    optimizer = stage.configure_optimizers()
+    losses = stage._losses(batch)
+    optimizer.zero_grad()
+    (losses["v_loss"] + losses["q_loss"] + losses["actor_loss"]).backward()
+    optimizer.step()
+    with torch.no_grad():
+        for target, online in zip(
+            stage.q_target.parameters(), stage.q_net.parameters(), strict=True
+        ):
+            target.lerp_(online, 0.1)
+    # CORL's order: V, then Q (with V(s') from before V moved) and the targets, then the actor
+    nets = reference._networks()
+    opts = {n: torch.optim.Adam(p, lr=reference.hparams.lr) for n, p in nets.items()}
+    obs_n, x, actions, rewards, next_x, terminals = reference._unpack(batch)
+    with torch.no_grad():
+        next_v = reference._v(next_x)
+    v_loss, adv = reference._v_loss(x, actions, reference._v(x))
+    for name, loss in (
+        ("v", lambda: v_loss),
+        ("q", lambda: reference._q_loss(next_v, x, actions, rewards, terminals)),
+        ("actor", lambda: reference._actor_loss(adv, obs_n, actions)),
+    ):
+        opts[name].zero_grad()
+        loss().backward()
+        opts[name].step()
+        if name == "q":
+            with torch.no_grad():
+                for target, online in zip(
+                    reference.q_target.parameters(), reference.q_net.parameters(), strict=True
+                ):
+                    target.lerp_(online, 0.1)
+    for (name, a), b in zip(
+        stage.state_dict().items(), reference.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), name
 
 
 def _chain(n: int):
@@ -282,7 +331,7 @@ class _AverageValue(Callback):
         self.states, self.last, self.values = states, last, []
 
     def on_train_batch_end(self, trainer, stage, *args):
-        if int(stage.updates) > stage.hparams.max_updates - self.last:
+        if int(stage.updates) > trainer.max_steps - self.last:
             self.values.append(stage.value(self.states).numpy())
 
 
@@ -295,11 +344,9 @@ def test_iql_value_reaches_expectile_fixed_point():
     for i in reversed(range(n)):
         expected[i] = tau * (1.0 + (gamma * expected[i + 1] if i + 1 < n else 0.0))
     torch.manual_seed(0)
-    stage = ValueStage(
-        n + 1, 2, True, gamma=gamma, expectile=tau, tau=0.1, hidden_dim=32, lr=3e-3, max_updates=400
-    )
+    stage = ValueStage(n + 1, 2, True, gamma=gamma, expectile=tau, tau=0.1, hidden_dim=32, lr=3e-3)
     average = _AverageValue(torch.eye(n + 1)[:n], last=150)
-    _trainer(max_epochs=100, limit_val_batches=0, callbacks=[average]).fit(
+    _trainer(max_steps=400, max_epochs=100, limit_val_batches=0, callbacks=[average]).fit(
         stage, datamodule=datamodule(_chain(n), batch_size=512, batches=100, val_fraction=0.0)
     )
     np.testing.assert_allclose(np.mean(average.values, axis=0), expected, atol=0.03)
@@ -365,10 +412,9 @@ def test_value_stage_reading_the_previous_observation_tells_pasts_apart(reads_pr
         tau=0.1,
         hidden_dim=32,
         lr=3e-3,
-        max_updates=400,
         previous_observation=reads_previous,
     )
-    _trainer(max_epochs=100, limit_val_batches=0).fit(
+    _trainer(max_steps=400, max_epochs=100, limit_val_batches=0).fit(
         stage, datamodule=datamodule(store, batch_size=128, batches=100, val_fraction=0.0)
     )
     labels = stage.compute_labels(store)["value"]

@@ -1,8 +1,28 @@
-"""What the diagnostics share: the bench run's folders and its budget (``benchmarks/methods.py``)."""
+"""What the diagnostics share: the bench run's folders and its tasks (``benchmarks/methods.py``),
+and their ``--quick`` mode (a temporary folder and ``--smoke`` budgets: seconds, for
+tests/test_benchmarks.py)."""
 
 import importlib.util
 import os
+import sys
+import tempfile
 from pathlib import Path
+
+
+def quick_mode() -> bool:
+    """True when ``--quick`` is on the command line (it is removed from ``sys.argv``): the
+    diagnostic then trains at ``--smoke`` budgets in a new temporary ``D2T2_HOME``. Call it
+    before :func:`use_bench_home`."""
+    if "--quick" not in sys.argv:
+        return False
+    sys.argv.remove("--quick")
+    home = tempfile.mkdtemp(prefix="d2t2-diagnostic-quick-")
+    os.environ.update(
+        D2T2_HOME=home,
+        MINARI_DATASETS_PATH=f"{home}/minari",
+        MLFLOW_TRACKING_URI=f"sqlite:///{home}/mlflow.db",
+    )
+    return True
 
 
 def use_bench_home(default: str = "/tmp/d2t2-bench") -> str:
@@ -18,7 +38,7 @@ def use_bench_home(default: str = "/tmp/d2t2-bench") -> str:
 
 
 def bench_methods():
-    """``benchmarks/methods.py`` as a module (BENCH, TASKS)."""
+    """``benchmarks/methods.py`` as a module (TASKS, combo_overrides, evaluate_combo)."""
     spec = importlib.util.spec_from_file_location(
         "bench_methods", Path(__file__).resolve().parents[1] / "methods.py"
     )

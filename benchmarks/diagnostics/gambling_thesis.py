@@ -1,17 +1,21 @@
 """Which decisions each method gambles at on ``gambling`` (docs/methods.md, the thesis).
 
-    python benchmarks/diagnostics/gambling_thesis.py [STATE] [SEEDS] [VARIANTS]
+    python benchmarks/diagnostics/gambling_thesis.py [STATE] [SEEDS] [VARIANTS] [--quick]
 
 STATE is the env's ``state`` (choice / outcome / step; default choice), SEEDS the pipeline
 seeds (default 0,1,2), VARIANTS a comma-separated subset of the table below (default all). The
 budgets are tests/test_thesis.py's; each variant is run through ``run_pipeline`` and evaluated on
 40 greedy episodes (seed 10000); the printout is the share of episodes that gambled at each
 decision and the mean return (optimum 3). Caches under $D2T2_HOME (default /tmp/d2t2-gambling).
+``--quick``: ``--smoke`` budgets in a temporary folder, 4 episodes (tests/test_benchmarks.py).
 """
 
 import os
 import sys
 
+from bench_setup import quick_mode
+
+QUICK = quick_mode()
 HOME = os.environ.setdefault("D2T2_HOME", "/tmp/d2t2-gambling")
 os.environ.setdefault("MINARI_DATASETS_PATH", f"{HOME}/minari")
 os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{HOME}/mlflow.db")
@@ -60,12 +64,19 @@ def main() -> None:
     for seed in seeds:
         for name in chosen:
             method, extra = VARIANTS[name]
-            overrides = {**BUDGET, **extra, "seed": seed, "data.recipe_params.state": state}
+            budget = {} if QUICK else BUDGET
+            overrides = {**budget, **extra, "seed": seed, "data.recipe_params.state": state}
             result = run_pipeline(
-                f"gambling-{method}", overrides, progress=False, evaluate=False, register=False
+                f"gambling-{method}",
+                overrides,
+                smoke=QUICK,
+                progress=False,
+                evaluate=False,
+                register=False,
             )
+            episodes, envs = (4, 4) if QUICK else (40, 10)
             evaluation = evaluate_bundle(
-                result.bundle_path, episodes=40, num_envs=10, seed=10_000, progress=False
+                result.bundle_path, episodes=episodes, num_envs=envs, seed=10_000, progress=False
             )
             pending = np.stack(
                 [

@@ -1,7 +1,7 @@
 """Are the bench's evaluation episodes enough to rank two methods? (docs/results.md, weak, PointMaze)
 
     python benchmarks/diagnostics/more_episodes.py TASK CONDITION METHODS [--episodes N]
-        [--eval-seed S] [--seeds 0,1,2,3,4] [--set KEY=VALUE ...]
+        [--eval-seed S] [--seeds 0,1,2,3,4] [--set KEY=VALUE ...] [--quick]
 
     e.g. ... frozenlake-weak 0.6 IQL,D2T2-steer-n --episodes 1000
 
@@ -12,14 +12,16 @@ the bench first), evaluates each on N (default 1000) fresh episodes (evaluation 
 N x the run's seed; default S 50000, away from the bench's 10000-19099), and prints the task's
 score (the success rate; PointMaze the normalised score, Tailgate and gambling the return) per
 seed, mean +- standard error per method and, for two methods, the paired differences (second
-minus first). DT(t) (a grid of targets) is not supported.
+minus first). DT(t) (a grid of targets) is not supported. ``--quick``: trains at ``--smoke``
+budgets in a temporary folder instead of refusing (tests/test_benchmarks.py).
 """
 
 import argparse
 import sys
 
-from bench_setup import bench_methods, headline_score, use_bench_home
+from bench_setup import bench_methods, headline_score, quick_mode, use_bench_home
 
+QUICK = quick_mode()
 use_bench_home()
 methods = bench_methods()
 
@@ -70,11 +72,16 @@ def main() -> None:
         experiment, extra = methods.experiment_of(spec["experiment"], method)
         scores[name] = []
         for run_seed in seeds:
-            budget = methods.combo_budget(task, args.condition, run_seed, overrides)
+            budget = methods.combo_overrides(task, args.condition, run_seed, overrides)
             result = run_pipeline(
-                experiment, {**budget, **extra}, progress=False, evaluate=False, register=False
+                experiment,
+                {**budget, **extra},
+                smoke=QUICK,
+                progress=False,
+                evaluate=False,
+                register=False,
             )
-            if not all(stage.cached for stage in result.stages.values()):
+            if not QUICK and not all(stage.cached for stage in result.stages.values()):
                 sys.exit(
                     f"{task} {args.condition} seed {run_seed} {name}: not in the stage cache "
                     f"under $D2T2_HOME - run benchmarks/methods.py first (with the same --set)"

@@ -2,12 +2,13 @@
 FrozenLake").
 
     python benchmarks/diagnostics/steering_settings.py TASK CONDITION SEEDS SETTINGS [key=value ...]
+        [--quick]
 
     e.g. ... frozenlake 1.0 0,1,2,3,4 0:0.1,0.01:0.1,0.01:0.05
 
 For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
-``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION with the bench
-budget, then evaluates the *same* bundle on that script's evaluation episodes once per setting
+``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION as that script
+does, then evaluates the *same* bundle on that script's evaluation episodes once per setting
 ``q_margin:action_min_prob[:min_prob]`` (the steering actor's, docs/methods.md; ``min_prob``
 defaults to the bundle's) and prints the success rate
 (PointMaze: the normalised score; Tailgate and gambling: the mean return) per seed and the
@@ -18,14 +19,15 @@ stages were trained with. Extra ``key=value`` are pipeline overrides.
 A seed trained here in one pipeline on a fresh home is another draw of g_zeta and the policy
 than the same seed in ``benchmarks/methods.py``, where a baseline trained the value stage first
 (the pipeline seeds once per run, so the stages after a cached one start from another random
-state).
+state). ``--quick``: ``--smoke`` budgets in a temporary folder (tests/test_benchmarks.py).
 """
 
 import sys
 from contextlib import contextmanager
 
-from bench_setup import bench_methods, headline_score, use_bench_home
+from bench_setup import bench_methods, headline_score, quick_mode, use_bench_home
 
+QUICK = quick_mode()
 use_bench_home()
 methods = bench_methods()
 
@@ -62,14 +64,19 @@ def main() -> None:
     experiment, extra = methods.experiment_of(spec["experiment"], "d2t2-steer-n")
     rows = {}
     for seed in seeds:
-        base = methods.combo_budget(task, condition, seed, overrides)
+        base = methods.combo_overrides(task, condition, seed, overrides)
         result = run_pipeline(
-            experiment, {**base, **extra}, progress=False, evaluate=False, register=False
+            experiment,
+            {**base, **extra},
+            smoke=QUICK,
+            progress=False,
+            evaluate=False,
+            register=False,
         )
         rows[seed] = {}
         for setting in settings:
             with actor_settings(*setting):
-                metrics = methods.evaluate_combo(result.bundle_path, task, seed).metrics
+                metrics = methods.evaluate_combo(result.bundle_path, task, seed, QUICK).metrics
             rows[seed][" / ".join(f"{x:g}" for x in setting)] = round(
                 metrics[headline_score(task)], 3
             )

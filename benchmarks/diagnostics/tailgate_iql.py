@@ -1,9 +1,10 @@
 """Is Tailgate's critic right about crashes? (docs/results.md, Tailgate; docs/methods.md)
 
     python benchmarks/diagnostics/tailgate_iql.py [D_MARK] [SEED] [EXPECTILES] [key=value ...]
+        [--quick]
 
-With the bench budget of ``benchmarks/methods.py`` and Tailgate's critic budget there (cache
-under $D2T2_HOME, default /tmp/d2t2-bench), trains / loads IQL for each expectile (default
+As ``benchmarks/methods.py`` trains it (cache under $D2T2_HOME, default /tmp/d2t2-bench),
+trains / loads IQL for each expectile (default
 0.7,0.5) and prints, on the evaluation episodes of ``methods.py``: the IQL actor's return and
 crash rate; the same for the greedy policy of the learned Q over a 21-point grid of [-1, 1]
 (what a critic that picked continuous actions itself would do); the median spread of Q over
@@ -12,12 +13,14 @@ where the policy's advantage weighting (``stages.policy.params.weighting=advanta
 would put its weight: the share of it on the steps of the data's crash episodes, against their
 share of the steps.
 Extra ``key=value`` are pipeline overrides (e.g. ``stages.value.trainer.max_steps=2000``).
+``--quick``: ``--smoke`` budgets in a temporary folder, 2 episodes (tests/test_benchmarks.py).
 """
 
 import sys
 
-from bench_setup import bench_methods, use_bench_home
+from bench_setup import bench_methods, quick_mode, use_bench_home
 
+QUICK = quick_mode()
 use_bench_home()
 methods = bench_methods()
 
@@ -69,13 +72,13 @@ def main() -> None:
     seed = int(args[1]) if len(args) > 1 else 0
     expectiles = (args[2] if len(args) > 2 else "0.7,0.5").split(",")
     for expectile in expectiles:
-        overrides = methods.combo_budget(
+        overrides = methods.combo_overrides(
             "tailgate", d_mark, seed, {"stages.value.params.expectile": float(expectile), **user}
         )
         result = run_pipeline(
-            "tailgate-iql", overrides, progress=False, evaluate=False, register=False
+            "tailgate-iql", overrides, smoke=QUICK, progress=False, evaluate=False, register=False
         )
-        evaluation = methods.evaluate_combo(result.bundle_path, "tailgate", seed)
+        evaluation = methods.evaluate_combo(result.bundle_path, "tailgate", seed, QUICK)
         stage = result.stages["value"].module
         store = load_trajectories(result.dataset_id)
         states = torch.as_tensor(store.observations, dtype=torch.float32)
@@ -86,7 +89,9 @@ def main() -> None:
         rows = torch.randperm(len(states), generator=torch.Generator().manual_seed(0))[:2000]
         q = grid_q(stage, states[rows], previous[rows])
         spread = float((q.max(1).values - q.min(1).values).median())
-        greedy_return, greedy_crash = greedy_q_rollouts(stage, float(d_mark), seed)
+        greedy_return, greedy_crash = greedy_q_rollouts(
+            stage, float(d_mark), seed, 2 if QUICK else 100
+        )
         labels = stage.compute_labels(store)
         stats = advantage_stats(labels, np.arange(store.num_steps))
         weights = advantage_weights(

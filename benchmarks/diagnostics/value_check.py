@@ -1,12 +1,12 @@
 """Is the value function good enough to steer by? (docs/results.md, 1b; issue 16 item 3)
 
-    python benchmarks/diagnostics/value_check.py TASK P [SEEDS] [key=value ...]
+    python benchmarks/diagnostics/value_check.py TASK P [SEEDS] [key=value ...] [--quick]
 
 TASK is a FrozenLake task of ``benchmarks/methods.py`` (``frozenlake``, ``frozenlake-weak``,
 ``frozenlake-mixture``), P the intended-move probability. For each seed it loads the IQL value
-stage of that seed's dataset at the bench budget (training it if it is not cached under
-``$D2T2_HOME``, default /tmp/d2t2-bench) and evaluates *exactly*, on the true model, the success
-probability within 100 steps of
+stage of that seed's dataset as ``benchmarks/methods.py`` trains it (training it if it is not
+cached under ``$D2T2_HOME``, default /tmp/d2t2-bench) and evaluates *exactly*, on the true
+model, the success probability within 100 steps of
 
 * ``argmax Q``: the greedy policy of the learned Q (time-dependent, argmax_a Q(s, a, t), when
   the critic is time-aware),
@@ -29,12 +29,14 @@ The check (exit status 1 when it fails): at p = 0.6, argmax Q reaches ``MIN_GREE
 on every seed (0.65 on the epsilon-greedy data, 0.55 on the weak set; the best *stationary*
 policy reaches ~0.733, the gamma = 0.99 discounted-optimal one 0.7245, the time-dependent
 optimum 0.822), and the IQL actor differs from behaviour cloning on at least one cell.
+``--quick``: ``--smoke`` budgets in a temporary folder, no check (tests/test_benchmarks.py).
 """
 
 import sys
 
-from bench_setup import bench_methods, use_bench_home
+from bench_setup import bench_methods, quick_mode, use_bench_home
 
+QUICK = quick_mode()
 use_bench_home()
 methods = bench_methods()
 
@@ -98,19 +100,19 @@ def main() -> int:
         actions = np.broadcast_to(actions, (HORIZON, n_s))
         return policy_success_probability(np.eye(n_a)[actions], desc, float(p), HORIZON)
 
-    threshold = MIN_GREEDY_Q.get(task) if float(p) == 0.6 else None
+    threshold = MIN_GREEDY_Q.get(task) if float(p) == 0.6 and not QUICK else None
     print(
         f"| seed | argmax Q | IQL actor | greedy behaviour | actor != data's mode (cells) "
         f"| IQL's fixed point on the data | the data MDP's optimum | optimum "
         f"| V(start): learned / fixed point / optimum |  ({task}, p = {p}, "
-        f"{user or 'bench budget'})"
+        f"{user or 'experiment defaults'})"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     failed = []
     for seed in seeds:
-        overrides = methods.combo_budget(task, p, seed, user)
+        overrides = methods.combo_overrides(task, p, seed, user)
         result = run_pipeline(
-            "frozenlake-iql", overrides, progress=False, evaluate=False, register=False
+            "frozenlake-iql", overrides, smoke=QUICK, progress=False, evaluate=False, register=False
         )
         stage = result.stages["value"].module
         with torch.no_grad():

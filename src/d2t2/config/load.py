@@ -320,6 +320,9 @@ def _experiment_node(name: str, overrides: Mapping[str, Any]) -> tuple[DictConfi
     cfg = _merge(OmegaConf.structured(ExperimentConfig), raw, where)
     for stage_name, stage_cfg in resolved_stages.items():
         cfg.stages[stage_name] = stage_cfg
+    overrides = dict(overrides)
+    size = overrides.pop("size", None)
+    cfg = _apply_size(cfg, str(cfg.size if size is None else size), where)
     if overrides:
         cfg = _apply_overrides(cfg, overrides, where)
     try:
@@ -327,6 +330,23 @@ def _experiment_node(name: str, overrides: Mapping[str, Any]) -> tuple[DictConfi
     except OmegaConfBaseException as err:
         raise ConfigError(f"{where}: {_describe(err)}") from None
     return cfg, where
+
+
+def _apply_size(cfg: DictConfig, size: str, where: str) -> DictConfig:
+    """The experiment with its size profile ``size`` applied (``default``: as the file is)."""
+    if size == "default":
+        cfg.size = size
+        return cfg
+    profiles = cfg.get("sizes") or {}
+    if size not in profiles:
+        known = ", ".join(["default", *profiles])
+        raise ConfigError(f"{where}: size {size!r} is not defined here (sizes: {known})")
+    pairs = OmegaConf.to_container(profiles[size])
+    if not isinstance(pairs, dict) or any(k in ("size", "sizes") for k in pairs):
+        raise ConfigError(f"{where}: sizes.{size} must map dotted config keys to values")
+    cfg = _apply_overrides(cfg, pairs, f"{where}: sizes.{size}")
+    cfg.size = size
+    return cfg
 
 
 def _to_object(node: DictConfig, where: str) -> Any:

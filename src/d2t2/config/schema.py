@@ -173,6 +173,12 @@ class ExperimentConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     registered_model_name: str | None = None
     description: str = ""
+    #: The named model-size and budget profile: ``default`` (what the experiment's file sets:
+    #: the configuration docs/results.md measures) or a name under ``sizes``, whose dotted keys
+    #: are applied over the file before the command line's overrides (``size=paper``).
+    size: str = "default"
+    #: ``{profile: {dotted key: value}}``, e.g. ``paper: {stages.policy.params.n_layer: 3}``
+    sizes: dict[str, dict[str, Any]] = field(default_factory=dict)
     #: Intra-op threads for training. The stages' models are small: on a 2-core machine one
     #: thread is faster than two (a second thread mostly adds contention); raise it for large
     #: policies on many cores.

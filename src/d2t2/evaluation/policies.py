@@ -360,13 +360,7 @@ class SteeringActor(Actor):
         plausible = probs >= self.action_min_prob
         greedy = probs.argmax(-1)
         plausible[torch.arange(len(probs)), greedy] = True
-        q = torch.stack(
-            [
-                self.value.q_value(observations, torch.full_like(timesteps, a), timesteps, previous)
-                for a in range(probs.shape[1])
-            ],
-            -1,
-        )
+        q = self.value.q_values(observations, timesteps, previous)  # (M, n), one critic forward
         q[torch.arange(len(q)), greedy] += bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q

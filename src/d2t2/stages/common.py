@@ -145,7 +145,7 @@ def adamw_with_warmup(
 ) -> dict:
     """AdamW (decay only on >= 2-D weights) with a linear warmup to ``lr`` over
     ``warmup_steps`` optimiser steps, then constant (the DT recipe), for configure_optimizers."""
-    optimizer = torch.optim.AdamW(decay_param_groups(module, weight_decay), lr=lr)
+    optimizer = torch.optim.AdamW(decay_param_groups(module, weight_decay), lr=lr, foreach=True)
     warmup = max(1, warmup_steps)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: min(1.0, (step + 1) / warmup)

@@ -170,8 +170,14 @@ class GuidanceStage(TransformerStage):
         self.code_valid[: len(codes)] = True
 
     def code_index(self, targets_n: torch.Tensor) -> torch.Tensor:
-        """Nearest valid code of normalised targets (..., obs_dim) -> (...) int64."""
-        d2 = ((targets_n.unsqueeze(-2) - self.codebook) ** 2).sum(-1)
+        """Nearest valid code of normalised targets (..., obs_dim) -> (...) int64.
+
+        ``|t - c|^2 = |t|^2 - 2 t.c + |c|^2``: one matrix product instead of a (..., n_codes,
+        obs_dim) difference tensor, in fp32 whatever the autocast (a bf16 product would blur
+        which code is nearest)."""
+        with torch.autocast(targets_n.device.type, enabled=False):
+            t, codes = targets_n.float(), self.codebook
+            d2 = (t * t).sum(-1, keepdim=True) - 2.0 * t @ codes.T + (codes * codes).sum(-1)
         return d2.masked_fill(~self.code_valid, float("inf")).argmin(-1)
 
     @torch.no_grad()

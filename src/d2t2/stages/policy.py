@@ -220,7 +220,8 @@ class PolicyStage(TransformerStage):
             if log_std is None:
                 per_step = ((out - actions) ** 2).mean(-1)
             else:
-                nll = -torch.distributions.Normal(out, log_std.exp()).log_prob(actions)
+                dist = torch.distributions.Normal(out, log_std.exp(), validate_args=False)
+                nll = -dist.log_prob(actions)
                 per_step = nll.sum(-1)
         if self.hparams.weighting == "advantage":
             per_step = per_step * advantage_weights(

@@ -50,11 +50,13 @@ contraction to keep the critics' noise from compounding: on deterministic Frozen
 expectile 0.99 V(start) reached 2.6 and 4.4 against a maximum of 1, and 1.04-1.05 with the bounds
 (docs/results.md, the value check).
 
-Update budget. The three losses have three optimisers under manual optimisation, and Lightning's
-``global_step`` counts every optimiser step (Lightning issue #17958): ``Trainer(max_steps=N)``
-would stop after N/3 agent updates. This stage counts agent updates in its ``updates`` buffer
-(saved in checkpoints) and stops the fit after ``max_updates`` of them; leave the Trainer's
-``max_steps`` unset (or >= 3 * max_updates).
+One update, one optimiser step. The three losses read the parameters as they were before the
+update (V's target critics, Q's target V(s'), the actor's advantages), and each trains its own
+network, so summing them and taking one backward pass and one Adam step over the three networks
+gives exactly CORL's three sequential steps (Adam is per parameter; ``grad_clip`` still clips
+each network's gradient on its own): the same weights, one pass through Lightning's optimiser
+machinery instead of three. ``trainer.max_steps`` therefore counts whole IQL updates, and the
+``updates`` buffer (saved in checkpoints) says how many were made.
 """
 
 from __future__ import annotations
@@ -130,12 +132,11 @@ class ValueStage(StageModule):
         *StageModule.derived_params,
         "action_dim",
         "discrete_actions",
-        "max_updates",
         "horizon",
     )
     #: V(s_t), Q(s_t, a_t) and the steering targets G_t of eq. 4 relabelled with them
     produces = ("value", "q_value", "guidance_target")
-    trainer_clips_gradients = False  # manual optimisation: _step clips
+    trainer_clips_gradients = False  # manual optimisation: training_step clips each network
 
     def __init__(
         self,
@@ -151,7 +152,6 @@ class ValueStage(StageModule):
         n_hidden: int = 2,
         actor: str = "gaussian",
         lr: float = 3e-4,
-        max_updates: int | None = None,
         grad_clip: float = 0.0,
         time_aware: bool = False,
         horizon: int | None = None,
@@ -209,13 +209,6 @@ class ValueStage(StageModule):
             "reward_scale": corl_reward_scale(facts.return_spread, facts.horizon),
             "horizon": facts.horizon,
         }
-
-    @classmethod
-    def budget(cls, max_steps: int) -> tuple[dict[str, Any], int]:
-        """``max_steps`` counts whole IQL updates. Lightning counts each of the three optimiser
-        steps (issue #17958), so the stage stops itself after ``max_updates`` and the Trainer's
-        limit, three times as many, is only a backstop."""
-        return {"max_updates": int(max_steps)}, 3 * int(max_steps)
 
     @torch.no_grad()
     def compute_labels(self, store) -> dict[str, np.ndarray]:
@@ -295,14 +288,16 @@ class ValueStage(StageModule):
         return self.v_net(x)[:, 0]
 
     def _actor_dist(self, obs_n: torch.Tensor):
+        # no argument validation: a NaN must reach training_step's finiteness check, which
+        # raises TrainingDivergedError before the step (and validation costs every update)
         out = self.actor(obs_n)
         if self.discrete:
-            return torch.distributions.Categorical(logits=out)
+            return torch.distributions.Categorical(logits=out, validate_args=False)
         mean = torch.tanh(out)
         if self.actor_log_std is None:
             return mean
         std = self.actor_log_std.clamp(-5.0, 2.0).exp()
-        return torch.distributions.Normal(mean, std)
+        return torch.distributions.Normal(mean, std, validate_args=False)
 
     @torch.no_grad()
     def value(
@@ -331,6 +326,22 @@ class ValueStage(StageModule):
         q = self.q_target(x, actions) / self.hparams.reward_scale
         done = self._no_time_left(timesteps)
         return q if done is None else torch.where(done, torch.zeros_like(q), q)
+
+    @torch.no_grad()
+    def q_values(
+        self,
+        observations: torch.Tensor,
+        timesteps: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Discrete actions: min_i Q_target_i(s, a[, t]) for every action a at once (B, n), in
+        reward units (one forward of each critic; :meth:`q_value` column by column)."""
+        if not self.discrete:
+            raise ValueError("q_values needs discrete actions; use q_value(observations, actions)")
+        x = self._critic_input(self._state(observations, previous), timesteps)
+        q = torch.minimum(self.q_target.q1(x), self.q_target.q2(x)) / self.hparams.reward_scale
+        done = self._no_time_left(timesteps)
+        return q if done is None else q.masked_fill(done[:, None], 0.0)
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
@@ -365,11 +376,12 @@ class ValueStage(StageModule):
         next_x = self._critic_input(next_n, t + 1)
         return obs_n, x, batch["actions"], rewards, next_x, done
 
-    def _v_loss(self, x, actions) -> tuple[torch.Tensor, torch.Tensor]:
-        """Expectile regression of V towards the target critics; returns (loss, advantage)."""
+    def _v_loss(self, x, actions, v) -> tuple[torch.Tensor, torch.Tensor]:
+        """Expectile regression of V (``v`` = V(x)) towards the target critics; returns (loss,
+        advantage)."""
         with torch.no_grad():
             target_q = self.q_target(x, actions)
-        adv = target_q - self._v(x)
+        adv = target_q - v
         return asymmetric_l2_loss(adv, self.hparams.expectile), adv
 
     def _q_targets(self, next_v, rewards, terminals) -> torch.Tensor:
@@ -402,67 +414,62 @@ class ValueStage(StageModule):
             bc = -dist.log_prob(actions.reshape(dist.mean.shape)).sum(-1)
         return torch.mean(weights * bc)
 
-    def _step(self, optimizer, loss: torch.Tensor, what: str) -> None:
-        # Before the step: a NaN never reaches the weights. Reported in agent updates.
-        check_finite(loss, f"ValueStage {what}", int(self.updates))
-        optimizer.zero_grad(set_to_none=True)
-        self.manual_backward(loss)
-        if self.grad_clip > 0:
-            self.clip_gradients(optimizer, self.grad_clip, "norm")
-        optimizer.step()
-
-    def _update_v(self, opt, x, actions) -> tuple[torch.Tensor, torch.Tensor]:
-        loss, adv = self._v_loss(x, actions)
-        self._step(opt, loss, "v_loss")
-        return loss, adv
-
-    def _update_q(self, opt, next_v, x, actions, rewards, terminals) -> torch.Tensor:
-        loss = self._q_loss(next_v, x, actions, rewards, terminals)
-        self._step(opt, loss, "q_loss")
-        # Polyak averaging of the target critics: theta' <- (1 - tau) theta' + tau theta.
+    def _losses(self, batch) -> dict[str, torch.Tensor]:
+        """The three IQL losses of one batch, all from the parameters before the update (module
+        docstring), and V's mean for the logs."""
+        obs_n, x, actions, rewards, next_x, terminals = self._unpack(batch)
         with torch.no_grad():
-            for target, online in zip(
-                self.q_target.parameters(), self.q_net.parameters(), strict=True
-            ):
-                target.lerp_(online, self.hparams.tau)
-        return loss
+            next_v = self._v(next_x)
+        v = self._v(x)
+        v_loss, adv = self._v_loss(x, actions, v)
+        return {
+            "v_loss": v_loss,
+            "q_loss": self._q_loss(next_v, x, actions, rewards, terminals),
+            "actor_loss": self._actor_loss(adv, obs_n, actions),
+            "v_mean": v.detach().mean() / self.hparams.reward_scale,
+        }
 
-    def _update_actor(self, opt, adv, obs_n, actions) -> torch.Tensor:
-        loss = self._actor_loss(adv, obs_n, actions)
-        self._step(opt, loss, "actor_loss")
-        return loss
+    def _networks(self) -> dict[str, list[nn.Parameter]]:
+        actor = list(self.actor.parameters())
+        if self.actor_log_std is not None:
+            actor.append(self.actor_log_std)
+        return {
+            "v": list(self.v_net.parameters()),
+            "q": list(self.q_net.parameters()),
+            "actor": actor,
+        }
 
     # --- Lightning hooks -----------------------------------------------------------------
 
     def training_step(self, batch, batch_idx):
-        opt_v, opt_q, opt_actor = self.optimizers()
-        obs_n, x, actions, rewards, next_x, terminals = self._unpack(batch)
+        optimizer = self.optimizers()
+        losses = self._losses(batch)
+        trained = [losses["v_loss"], losses["q_loss"], losses["actor_loss"]]
+        # Before the step, one check for the three: a NaN never reaches the weights.
+        if not bool(torch.isfinite(torch.stack(trained)).all()):
+            for name in ("v_loss", "q_loss", "actor_loss"):
+                check_finite(losses[name], f"ValueStage {name}", int(self.updates))
+        optimizer.zero_grad(set_to_none=True)
+        self.manual_backward(trained[0] + trained[1] + trained[2])
+        if self.grad_clip > 0:
+            for params in self._networks().values():
+                torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+        optimizer.step()
+        # Polyak averaging of the target critics: theta' <- (1 - tau) theta' + tau theta.
         with torch.no_grad():
-            next_v = self._v(next_x)  # before V moves, as in CORL
-        v_loss, adv = self._update_v(opt_v, x, actions)
-        q_loss = self._update_q(opt_q, next_v, x, actions, rewards, terminals)
-        actor_loss = self._update_actor(opt_actor, adv, obs_n, actions)
+            torch._foreach_lerp_(
+                list(self.q_target.parameters()), list(self.q_net.parameters()), self.hparams.tau
+            )
         self.updates += 1
-        self._log("train", x, v_loss=v_loss, q_loss=q_loss, actor_loss=actor_loss)
-        if self.hparams.max_updates is not None and self.updates >= self.hparams.max_updates:
-            self.trainer.should_stop = True
+        for name, value in losses.items():
+            self.log_metric("train", name, value, prog_bar=name == "v_loss")
+
+    def on_train_epoch_end(self) -> None:
+        self.log("train/updates", self.updates.float())
 
     def validation_step(self, batch, batch_idx):
-        obs_n, x, actions, rewards, next_x, terminals = self._unpack(batch)
-        next_v = self._v(next_x)
-        v_loss, adv = self._v_loss(x, actions)
-        q_loss = self._q_loss(next_v, x, actions, rewards, terminals)
-        actor_loss = self._actor_loss(adv, obs_n, actions)
-        self._log("val", x, v_loss=v_loss, q_loss=q_loss, actor_loss=actor_loss)
-
-    def _log(self, split: str, x: torch.Tensor, **losses: torch.Tensor) -> None:
-        values = dict(losses, v_mean=self._v(x).mean() / self.hparams.reward_scale)
-        for name, value in values.items():
-            self.log_metric(split, name, value, prog_bar=name == "v_loss")
-        if split == "train":
-            self.log(
-                "train/updates", self.updates.float(), on_step=False, on_epoch=True, reduce_fx="max"
-            )
+        for name, value in self._losses(batch).items():
+            self.log_metric("val", name, value, prog_bar=name == "v_loss")
 
     def predict_step(self, batch, batch_idx):
         """V(s_t) of a transition batch: the ``value`` label column."""
@@ -471,12 +478,10 @@ class ValueStage(StageModule):
         )
 
     def configure_optimizers(self):
-        lr = self.hparams.lr
-        actor_params = list(self.actor.parameters())
-        if self.actor_log_std is not None:
-            actor_params.append(self.actor_log_std)
-        return [
-            torch.optim.Adam(self.v_net.parameters(), lr=lr),
-            torch.optim.Adam(self.q_net.parameters(), lr=lr),
-            torch.optim.Adam(actor_params, lr=lr),
-        ]
+        # one Adam over the three networks: per-parameter, so the same steps as three (module
+        # docstring)
+        return torch.optim.Adam(
+            [p for params in self._networks().values() for p in params],
+            lr=self.hparams.lr,
+            foreach=True,
+        )
