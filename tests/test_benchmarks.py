@@ -112,6 +112,7 @@ QUICK_RUNS = {
     "methods.py": (["run", "gambling"], "[1/1] choice s0"),
     "precision_probe.py": ([], "| 10 | 3 |"),
     "profile_run.py": (["gambling-bc"], "where the fits' time goes"),
+    "run_time.py": ([], "| gambling-bc |"),
     "smoke_time.py": (["gambling-bc"], "gambling-bc ("),
     "train_speed.py": ([], "d2t2 fit"),
     "update_profile.py": ([], "| gambling-d2t2-steer-n | ValueStage |"),

@@ -41,6 +41,49 @@ def test_every_task_method_experiment_exists_and_picks_its_method():
             assert set(method.stages) <= set(cfg.stages)
 
 
+@pytest.mark.parametrize("task", TASKS)
+def test_every_task_has_the_papers_sizes_as_a_named_profile(task):
+    """``size=paper`` is DT's shape over the task's small defaults (docs/benchmarks.md,
+    "Choosing the defaults"); every method of the task loads with it."""
+    default = load_experiment(f"{task}-d2t2")
+    paper = load_experiment(f"{task}-d2t2", {"size": "paper"})
+    assert (default.size, paper.size) == ("default", "paper")
+    assert paper.data.batch_size == 64 < default.data.batch_size
+    for stage in ("guidance", "policy"):
+        assert paper.stages[stage].trainer.max_steps > default.stages[stage].trainer.max_steps
+    if task != "gambling":  # gambling's transformers were 32 wide before too
+        assert (
+            paper.stages["policy"].params["n_embd"]
+            == 64
+            > default.stages["policy"].params["n_embd"]
+        )
+    for method in (m for m in METHODS.values() if not m.diagnostic):
+        load_experiment(f"{task}-{method.name}", {"size": "paper"})
+
+
+def test_a_size_profile_comes_before_the_command_line_and_an_unknown_one_is_named():
+    cfg = load_experiment("frozenlake-d2t2", {"size": "paper", "stages.policy.params.n_layer": 5})
+    assert cfg.stages["policy"].params["n_layer"] == 5  # the command line wins
+    assert cfg.stages["policy"].params["n_embd"] == 64  # the profile
+    with pytest.raises(
+        ConfigError, match=r"size 'huge' is not defined here \(sizes: default, paper\)"
+    ):
+        load_experiment("frozenlake-d2t2", {"size": "huge"})
+
+
+def test_a_size_profile_of_unknown_keys_is_refused(tmp_path, monkeypatch):
+    root = _conf_copy(tmp_path, monkeypatch)
+    (root / "experiment" / "sized.yaml").write_text(
+        "extends: gambling\nsizes:\n  big:\n    stages.policy.trainer.max_stepz: 64\n"
+        "  wide:\n    stages.policy.params.n_embdd: 64\n"
+    )
+    with pytest.raises(ConfigError, match="sized.yaml: sizes.big: .*max_stepz"):
+        load_experiment("sized", {"size": "big"})
+    with pytest.raises(ConfigError, match="sized.yaml.*n_embdd"):
+        load_experiment("sized", {"size": "wide"})
+    load_experiment("sized")  # profiles are only read when asked for
+
+
 def test_env_follows_the_data_through_interpolation():
     cfg = load_experiment("frozenlake-d2t2", {"data.recipe_params.p": 0.8})
     assert cfg.env.kwargs["p"] == 0.8

@@ -32,7 +32,8 @@ LOSS_TOLERANCE = 0.01  # measured here: 0.68994 vs 0.68996
 @pytest.mark.parametrize("native", [True, False])
 def test_auto_resolves_by_the_hardware_and_only_transformers_take_bf16(monkeypatch, native):
     monkeypatch.setattr(hardware, "native_bf16", lambda accelerator="auto": native)
-    cfg = resolve_config("gambling-vdt")
+    wide = {"stages.policy.params.n_embd": hardware.CPU_BF16_MIN_WIDTH}
+    cfg = resolve_config("gambling-vdt", wide)
     assert cfg.precision == ("bf16" if native else "fp32")
     expected = "bf16-mixed" if native else "32-true"
     assert cfg.stages["policy"].trainer.precision == expected
@@ -41,6 +42,17 @@ def test_auto_resolves_by_the_hardware_and_only_transformers_take_bf16(monkeypat
     assert forced.precision == "fp32" and forced.stages["policy"].trainer.precision == "32-true"
     kept = resolve_config("gambling-vdt", {"stages.value.trainer.precision": "bf16-mixed"})
     assert kept.stages["value"].trainer.precision == "bf16-mixed"  # set explicitly: kept
+
+
+def test_auto_trains_a_narrow_transformer_in_fp32_on_a_cpu_and_bf16_can_still_be_forced(
+    monkeypatch,
+):
+    monkeypatch.setattr(hardware, "native_bf16", lambda accelerator="auto": True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    narrow = {"stages.policy.params.n_embd": hardware.CPU_BF16_MIN_WIDTH // 2}
+    assert resolve_config("gambling-bc", narrow).stages["policy"].trainer.precision == "32-true"
+    forced = resolve_config("gambling-bc", {**narrow, "precision": "bf16"})
+    assert forced.stages["policy"].trainer.precision == "bf16-mixed"
 
 
 def test_an_unknown_precision_is_refused():

@@ -6,4 +6,4 @@ recipe_params:
   epsilon: 0.4
 episodes: 1000
 context_length: 10
-batch_size: 64
+batch_size: 128

@@ -6,4 +6,4 @@ recipe_params:
   state: choice
 episodes: 2000
 context_length: 4
-batch_size: 64
+batch_size: 128

@@ -4,4 +4,4 @@ recipe_params:
   maze: umaze
 episodes: 200
 context_length: 20
-batch_size: 64
+batch_size: 128

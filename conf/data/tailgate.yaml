@@ -4,4 +4,4 @@ recipe_params:
   d_mark: 50.0
 episodes: 2800
 context_length: 5
-batch_size: 64
+batch_size: 128

@@ -23,12 +23,15 @@ stages:
       n_embd: 128
       n_layer: 3
       n_head: 1
+      dropout: 0.1
       lr: 0.0001
       warmup_steps: 10000
     trainer:
       max_steps: 100000
   latent:
     config: latent
+    trainer:
+      max_steps: 2000
   policy:
     config: policy
     params:

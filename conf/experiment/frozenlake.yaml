@@ -32,7 +32,10 @@ stages:
       return_min: 0
       return_max: 1
       beta: 10.0
-      hidden_dim: 128
+      # 96 wide, not 128: the same critic on the value check at 0.57x the FLOPs (argmax Q
+      # 0.740 / 0.702 / 0.771 exactly on the epsilon-greedy / weak / mixture data against
+      # 0.747 / 0.705 / 0.771; docs/benchmarks.md, "Choosing the defaults")
+      hidden_dim: 96
       gamma: 1.0
       time_aware: true
       time_relabel: true
@@ -50,3 +53,24 @@ evaluation:
   episodes: 100
   num_envs: 10
 registered_model_name: frozenlake-${method}
+# `size=paper`: the sizes before issue 28 (DT's shape: 64 wide, 3 layers, 4 heads, dropout 0.1,
+# 3000 steps of batches of 64, a 128-wide critic), ~15 minutes here instead of ~1
+sizes:
+  paper:
+    data.batch_size: 64
+    stages.value.params.hidden_dim: 128
+    stages.guidance.params.n_embd: 64
+    stages.guidance.params.n_layer: 3
+    stages.guidance.params.n_head: 4
+    stages.guidance.params.dropout: 0.1
+    stages.guidance.params.lr: 0.0003
+    stages.guidance.params.warmup_steps: 200
+    stages.guidance.trainer.max_steps: 3000
+    stages.latent.trainer.max_steps: 2000
+    stages.policy.params.n_embd: 64
+    stages.policy.params.n_layer: 3
+    stages.policy.params.n_head: 4
+    stages.policy.params.dropout: 0.1
+    stages.policy.params.lr: 0.0003
+    stages.policy.params.warmup_steps: 200
+    stages.policy.trainer.max_steps: 3000

@@ -18,30 +18,33 @@ stages:
       # V close to the best in-sample Q: VDT is evaluated on V (docs/methods.md, deviation 1)
       expectile: 0.99
     trainer:
-      max_steps: 3000
+      max_steps: 2000
   guidance:
     config: guidance
-    params:
-      n_embd: 32
-      n_layer: 2
-      n_head: 2
-    trainer:
-      max_steps: 800
   latent:
     config: latent
-    trainer:
-      max_steps: 800
   policy:
     config: policy
-    params:
-      n_embd: 32
-      n_layer: 2
-      n_head: 2
-      dropout: 0.0
-    trainer:
-      # DT needs ~3000 steps (dropout 0) to learn its rtg conditioning here (docs/methods.md)
-      max_steps: 3000
 evaluation:
   episodes: 200
   num_envs: 20
 registered_model_name: gambling-${method}
+# `size=paper`: the sizes before issue 28 (batches of 64, 3000 critic updates, 2-layer 2-head
+# transformers; the policy 3000 steps: DT needs them, at dropout 0, to learn its rtg
+# conditioning here, docs/methods.md)
+sizes:
+  paper:
+    data.batch_size: 64
+    stages.value.trainer.max_steps: 3000
+    stages.guidance.params.n_layer: 2
+    stages.guidance.params.n_head: 2
+    stages.guidance.params.lr: 0.0003
+    stages.guidance.params.warmup_steps: 200
+    stages.guidance.trainer.max_steps: 800
+    stages.latent.trainer.max_steps: 800
+    stages.policy.params.n_layer: 2
+    stages.policy.params.n_head: 2
+    stages.policy.params.dropout: 0.0
+    stages.policy.params.lr: 0.0003
+    stages.policy.params.warmup_steps: 200
+    stages.policy.trainer.max_steps: 3000

@@ -27,10 +27,27 @@ stages:
     config: latent
   policy:
     config: policy
-    params:
-      n_layer: 4
-      n_head: 8
 evaluation:
   episodes: 100
   num_envs: 10
 registered_model_name: tailgate-${method}
+# `size=paper`: the sizes before issue 28 (64 wide, 3000 steps of batches of 64; the policy with
+# the appendix's best 4 layers and 8 heads, Tables 6-7), several times the training of the default
+sizes:
+  paper:
+    data.batch_size: 64
+    stages.guidance.params.n_embd: 64
+    stages.guidance.params.n_layer: 3
+    stages.guidance.params.n_head: 4
+    stages.guidance.params.dropout: 0.1
+    stages.guidance.params.lr: 0.0003
+    stages.guidance.params.warmup_steps: 200
+    stages.guidance.trainer.max_steps: 3000
+    stages.latent.trainer.max_steps: 2000
+    stages.policy.params.n_embd: 64
+    stages.policy.params.n_layer: 4
+    stages.policy.params.n_head: 8
+    stages.policy.params.dropout: 0.1
+    stages.policy.params.lr: 0.0003
+    stages.policy.params.warmup_steps: 200
+    stages.policy.trainer.max_steps: 3000

@@ -7,4 +7,4 @@ params:
   kl_weight: 1.0
   lr: 0.001
 trainer:
-  max_steps: 2000
+  max_steps: 300

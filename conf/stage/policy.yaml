@@ -1,12 +1,13 @@
 # The decision-transformer family (Algorithm 2); the method picks the conditioning token.
+# Sized as conf/stage/guidance.yaml (the recipe tasks' defaults; `size=paper` for DT's sizes).
 kind: policy
 params:
-  n_embd: 64
-  n_layer: 3
-  n_head: 4
+  n_embd: 32
+  n_layer: 1
+  n_head: 1
   dropout: 0.1
-  lr: 0.0003
-  warmup_steps: 200
+  lr: 0.001
+  warmup_steps: 50
   action_loss: mse
 trainer:
-  max_steps: 3000
+  max_steps: 500

@@ -3,7 +3,10 @@
 bf16 mixed precision pays where the hardware multiplies bf16 natively: CPUs with AMX or
 AVX512-BF16 (a bf16 GEMM ~5-6x fp32 there) and CUDA GPUs that support bf16. Elsewhere (e.g. an
 AVX512 CPU without BF16, where oneDNN emulates it) bf16 is several times *slower* than fp32, so
-``precision: auto`` picks fp32 there.
+``precision: auto`` picks fp32 there. On a CPU it also needs matrices large enough to pay for
+the casts around them: a transformer narrower than :data:`CPU_BF16_MIN_WIDTH` trains in fp32
+under ``auto`` (on an AVX512-BF16 CPU a 32-wide update was up to 2x slower in bf16), so the
+small default models train in the same fp32 on every CPU kind.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ Precision = Literal["bf16", "fp32"]
 PRECISION_SETTINGS = ("auto", "bf16", "fp32")
 #: the Lightning Trainer precision of each resolved setting, for the stages that take it
 TRAINER_PRECISION = {"bf16": "bf16-mixed", "fp32": "32-true"}
+#: the narrowest transformer (n_embd) that ``auto`` trains in bf16 on a CPU
+CPU_BF16_MIN_WIDTH = 128
 
 
 def native_bf16(accelerator: str = "auto") -> bool:
@@ -36,4 +41,21 @@ def resolve_precision(setting: str, accelerator: str = "auto") -> Precision:
     return setting  # type: ignore[return-value]
 
 
-__all__ = ["PRECISION_SETTINGS", "TRAINER_PRECISION", "native_bf16", "resolve_precision"]
+def bf16_pays(width: int, accelerator: str = "auto") -> bool:
+    """Whether ``auto``'s bf16 pays for a transformer ``width`` wide: always on a CUDA GPU,
+    from :data:`CPU_BF16_MIN_WIDTH` on a CPU."""
+    import torch
+
+    if accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available():
+        return True
+    return int(width) >= CPU_BF16_MIN_WIDTH
+
+
+__all__ = [
+    "CPU_BF16_MIN_WIDTH",
+    "PRECISION_SETTINGS",
+    "TRAINER_PRECISION",
+    "bf16_pays",
+    "native_bf16",
+    "resolve_precision",
+]

@@ -107,18 +107,28 @@ def resolve_config(
 def apply_precision(cfg: ExperimentConfig) -> ExperimentConfig:
     """Resolve ``cfg.precision`` for this machine (d2t2.hardware) and set the Trainer precision
     of every stage from it: bf16 mixed precision for the stages that take it (the transformers,
-    ``StageModule.mixed_precision``), fp32 for the others (IQL's TD targets and the VAE's KL are
-    precision-sensitive and cheap). A stage whose ``trainer.precision`` is set to anything but
-    the default keeps it. The resolved values enter the stage keys and the logged config."""
-    from d2t2.hardware import TRAINER_PRECISION, resolve_precision
+    ``StageModule.mixed_precision``; under ``auto`` only those wide enough for bf16 to pay,
+    :func:`d2t2.hardware.bf16_pays`), fp32 for the others (IQL's TD targets and the VAE's KL
+    are precision-sensitive and cheap). A stage whose ``trainer.precision`` is set to anything
+    but the default keeps it. The resolved values enter the stage keys and the logged config."""
+    import inspect
+
+    from d2t2.hardware import TRAINER_PRECISION, bf16_pays, resolve_precision
     from d2t2.stages import STAGES
 
     default = TrainerConfig().precision
+    automatic = cfg.precision == "auto"
     cfg.precision = resolve_precision(cfg.precision)
     for stage in cfg.stages.values():
         if stage.trainer.precision != default:
             continue
-        takes_it = getattr(STAGES.get(stage.kind), "mixed_precision", False)
+        stage_cls = STAGES.get(stage.kind)
+        takes_it = getattr(stage_cls, "mixed_precision", False)
+        if takes_it and automatic:
+            width = stage.params.get("n_embd")
+            if width is None:
+                width = inspect.signature(stage_cls.__init__).parameters["n_embd"].default
+            takes_it = bf16_pays(width, stage.trainer.accelerator)
         stage.trainer.precision = TRAINER_PRECISION[cfg.precision if takes_it else "fp32"]
     return cfg
 
