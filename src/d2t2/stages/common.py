@@ -146,7 +146,11 @@ def fused_kernel(module: torch.nn.Module) -> dict[str, bool]:
     models the per-tensor bookkeeping of the foreach step (a host read of every tensor's step
     count) cost up to a third of a critic update (docs/benchmarks.md, "Per-update cost")."""
     devices = {p.device.type for p in module.parameters()}
-    return {"fused": True} if devices <= {"cpu", "cuda"} else {"foreach": True}
+    # Lightning refuses to clip a fused optimizer's gradients under mixed precision (the fused
+    # step would unscale them itself)
+    trainer = getattr(module, "_trainer", None)
+    mixed = "mixed" in str(getattr(trainer, "precision", ""))
+    return {"fused": True} if devices <= {"cpu", "cuda"} and not mixed else {"foreach": True}
 
 
 def adamw_with_warmup(
