@@ -43,12 +43,21 @@ stages:
       # goal's value over ~40-step paths (benchmarks/diagnostics/value_check.py)
       lr: 0.001
       tau: 0.02
+  # One layer and one head (the stage defaults have two of each): every method's 5-seed score
+  # held on the epsilon-greedy data at p = 0.6 (docs/benchmarks.md, "Choosing the defaults"),
+  # an update costs ~40% less, and a 1-layer model evaluates exactly on its KV cache
   guidance:
     config: guidance
+    params:
+      n_layer: 1
+      n_head: 1
   latent:
     config: latent
   policy:
     config: policy
+    params:
+      n_layer: 1
+      n_head: 1
 evaluation:
   episodes: 100
   num_envs: 10

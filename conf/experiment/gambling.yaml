@@ -25,6 +25,8 @@ stages:
     config: latent
   policy:
     config: policy
+    params:
+      dropout: 0.0
 evaluation:
   episodes: 200
   num_envs: 20
@@ -36,15 +38,10 @@ sizes:
   paper:
     data.batch_size: 64
     stages.value.trainer.max_steps: 3000
-    stages.guidance.params.n_layer: 2
-    stages.guidance.params.n_head: 2
     stages.guidance.params.lr: 0.0003
     stages.guidance.params.warmup_steps: 200
     stages.guidance.trainer.max_steps: 800
     stages.latent.trainer.max_steps: 800
-    stages.policy.params.n_layer: 2
-    stages.policy.params.n_head: 2
-    stages.policy.params.dropout: 0.0
     stages.policy.params.lr: 0.0003
     stages.policy.params.warmup_steps: 200
     stages.policy.trainer.max_steps: 3000

@@ -3,8 +3,8 @@
 kind: policy
 params:
   n_embd: 32
-  n_layer: 1
-  n_head: 1
+  n_layer: 2
+  n_head: 2
   dropout: 0.1
   lr: 0.001
   warmup_steps: 50
