@@ -496,6 +496,8 @@ def cmd_report(args) -> None:
             print("| " + " | ".join(line) + " |")
     if args.paired:
         print_paired(args.task, args.paired, rows, conditions, methods)
+    for against in args.against:
+        print_against(args.task, Path(against), rows, conditions, methods)
     print()
     out = RESULTS / f"methods_{args.task}.json"
     out.write_text(json.dumps(summary, indent=2) + "\n")
@@ -532,6 +534,52 @@ def print_paired(task: str, ours: str, rows: list, conditions: list[str], method
                 else:
                     line.append("-")
             print("| " + " | ".join(line) + " |")
+
+
+#: metrics where lower is better (the rest: higher is better)
+LOWER_IS_BETTER = {"crash_rate", "gamble_rate"}
+
+
+def print_against(task: str, other: Path, rows: list, conditions: list[str], methods: list[str]):
+    """These results against another results folder's (``--against``, e.g. the tables before a
+    change of defaults), per condition, metric and method: both means +- s.e., the paired
+    difference over the seeds both have, and whether this one is worse than the other by more
+    than the other's standard error (``fell``)."""
+    from d2t2.evaluation.metrics import mean_se
+
+    files = sorted((other / "methods" / task).glob("*.json"))
+    if not files:
+        sys.exit(f"--against {other}: no results under {other / 'methods' / task}")
+    before = {(r["condition"], r["seed"]): r for r in (json.loads(f.read_text()) for f in files)}
+    for metric in TASKS[task]["metrics"]:
+        sign = -1.0 if metric in LOWER_IS_BETTER else 1.0
+        print(f"\n### {task}: {metric}, these results against {other} (paired over seeds)\n")
+        print("| condition | method | now | before | now - before (paired) | fell by > 1 s.e. |")
+        print("|---|---|---|---|---|---|")
+        for c in conditions:
+            for m in methods:
+                now = {
+                    r["seed"]: r["methods"][m]["metrics"][metric]
+                    for r in rows
+                    if r["condition"] == c and metric in r["methods"].get(m, {}).get("metrics", {})
+                }
+                old = {
+                    s: r["methods"][m]["metrics"][metric]
+                    for (cc, s), r in before.items()
+                    if cc == c and metric in r["methods"].get(m, {}).get("metrics", {})
+                }
+                if len(now) < 2 or len(old) < 2:
+                    continue
+                (a, a_se), (b, b_se) = mean_se(list(now.values())), mean_se(list(old.values()))
+                common = sorted(set(now) & set(old))
+                diff = "-"
+                if len(common) > 1:
+                    d, d_se = mean_se([now[s] - old[s] for s in common])
+                    diff = f"{d:+.3g} ± {d_se:.2g}"
+                fell = "yes" if sign * (a - b) < -b_se else "no"
+                print(
+                    f"| {c} | {m} | {a:.3g} ± {a_se:.2g} | {b:.3g} ± {b_se:.2g} | {diff} | {fell} |"
+                )
 
 
 def plot(task: str, summary: dict, conditions: list[str], methods: list[str]) -> None:
@@ -631,6 +679,15 @@ def main() -> None:
         "--paired",
         metavar="METHOD",
         help="also print METHOD minus every other method, paired seed by seed",
+    )
+    report.add_argument(
+        "--against",
+        action="append",
+        default=[],
+        metavar="RESULTS_DIR",
+        help="also compare every method with another results folder's (repeatable), e.g. the "
+        "tables before a change: both means, the paired difference, and whether it fell by more "
+        "than the other's standard error",
     )
     args = parser.parse_args()
     (cmd_run if args.command == "run" else cmd_report)(args)

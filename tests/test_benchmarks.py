@@ -8,6 +8,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -58,7 +59,9 @@ def write_combo(module, condition, seed, successes):
 def test_report_gives_mean_and_standard_error_over_seeds(methods, tmp_path, capsys):
     for seed, (bc, iql) in enumerate([(0.5, 0.7), (0.7, 0.8), (0.6, 0.9)]):
         write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
-    methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None))
+    methods.cmd_report(
+        argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None, against=[])
+    )
     summary = json.loads((tmp_path / "results" / "methods_frozenlake.json").read_text())
     cell = summary["conditions"]["0.6"]
     assert cell["seeds"] == [0, 1, 2]
@@ -77,17 +80,45 @@ def test_report_pairs_a_method_with_every_other_seed_by_seed(methods, tmp_path, 
         [{"BC": 0.5, "IQL": 0.7}, {"BC": 0.7, "IQL": 0.8}, {"BC": 0.6, "IQL": 0.9}, {"BC": 0.1}]
     ):
         write_combo(methods, "0.6", seed, rates)
-    methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="IQL"))
+    methods.cmd_report(
+        argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="IQL", against=[])
+    )
     out = capsys.readouterr().out
     assert "success_rate, IQL minus each method (paired over seeds)" in out
     assert "| 0.6 | +0.2 ± 0.058 (3 of 3 above) |" in out
     with pytest.raises(SystemExit, match="--paired VDT: not in these results"):
-        methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="VDT"))
+        methods.cmd_report(
+            argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="VDT", against=[])
+        )
+
+
+def test_report_against_other_results_flags_a_fall_beyond_their_standard_error(
+    methods, tmp_path, capsys, monkeypatch
+):
+    # before: BC 0.5/0.7/0.6 (mean 0.6, s.e. 0.058), IQL 0.7/0.8/0.9 (0.8, s.e. 0.058)
+    for seed, (bc, iql) in enumerate([(0.5, 0.7), (0.7, 0.8), (0.6, 0.9)]):
+        write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
+    before = tmp_path / "before"
+    (tmp_path / "results").rename(before)
+    # now: BC 0.05 lower on every seed (within its s.e.), IQL 0.1 lower (beyond it)
+    for seed, (bc, iql) in enumerate([(0.45, 0.6), (0.65, 0.7), (0.55, 0.8)]):
+        write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
+    args = argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None)
+    methods.cmd_report(argparse.Namespace(**vars(args), against=[str(before)]))
+    out = capsys.readouterr().out
+    assert re.search(
+        r"\| 0\.6 \| BC \| 0\.55 ± 0\.058 \| 0\.6 ± 0\.058 \| -0\.05 ± \S+ \| no \|", out
+    )
+    assert re.search(
+        r"\| 0\.6 \| IQL \| 0\.7 ± 0\.058 \| 0\.8 ± 0\.058 \| -0\.1 ± \S+ \| yes \|", out
+    )
 
 
 def test_report_without_results_says_what_to_run(methods, tmp_path):
     with pytest.raises(SystemExit, match="run frozenlake"):
-        methods.cmd_report(argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None))
+        methods.cmd_report(
+            argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None, against=[])
+        )
 
 
 def test_update_replaces_the_rerun_methods_rows_and_keeps_the_others(methods):
