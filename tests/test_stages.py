@@ -275,7 +275,7 @@ def test_one_backward_over_the_three_losses_gives_the_sequential_iql_steps():
             target.lerp_(online, 0.1)
     # CORL's order: V, then Q (with V(s') from before V moved) and the targets, then the actor
     nets = reference._networks()
-    opts = {n: torch.optim.Adam(p, lr=reference.hparams.lr) for n, p in nets.items()}
+    opts = {n: torch.optim.Adam(p, lr=reference.hparams.lr, fused=True) for n, p in nets.items()}
     obs_n, x, actions, rewards, next_x, terminals = reference._unpack(batch)
     with torch.no_grad():
         next_v = reference._v(next_x)

@@ -140,13 +140,26 @@ def advantage_weights(batch, stats: torch.Tensor, beta: float, clip: float) -> t
     return torch.exp(beta * adv).clamp(max=clip)
 
 
+def fused_kernel(module: torch.nn.Module) -> dict[str, bool]:
+    """Adam(W)'s implementation for ``module``'s parameters: torch's fused kernel (one pass
+    over every tensor) on the CPU and CUDA, else the foreach one. On these small models the
+    foreach step's per-tensor bookkeeping (a host read of every tensor's step count) cost ~10-15%
+    of a critic update (docs/benchmarks.md, "Per-update cost"). Under mixed precision Lightning
+    refuses to clip a fused optimizer's gradients (it would unscale them itself): foreach."""
+    devices = {p.device.type for p in module.parameters()}
+    trainer = getattr(module, "_trainer", None)
+    mixed = "mixed" in str(getattr(trainer, "precision", ""))
+    return {"fused": True} if devices <= {"cpu", "cuda"} and not mixed else {"foreach": True}
+
+
 def adamw_with_warmup(
     module: torch.nn.Module, lr: float, weight_decay: float, warmup_steps: int
 ) -> dict:
     """AdamW (decay only on >= 2-D weights) with a linear warmup to ``lr`` over
     ``warmup_steps`` optimiser steps, then constant (the DT recipe), for configure_optimizers."""
-    # foreach: one call per step for all tensors; the same numbers as the per-tensor loop
-    optimizer = torch.optim.AdamW(decay_param_groups(module, weight_decay), lr=lr, foreach=True)
+    optimizer = torch.optim.AdamW(
+        decay_param_groups(module, weight_decay), lr=lr, **fused_kernel(module)
+    )
     warmup = max(1, warmup_steps)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: min(1.0, (step + 1) / warmup)

@@ -72,7 +72,7 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from d2t2.nn import MLP
-from d2t2.stages.common import DataFacts, StageModule, check_finite
+from d2t2.stages.common import DataFacts, StageModule, check_finite, fused_kernel
 
 EXP_ADV_MAX = 100.0
 ACTOR_KINDS = ("gaussian", "deterministic")
@@ -483,5 +483,5 @@ class ValueStage(StageModule):
         return torch.optim.Adam(
             [p for params in self._networks().values() for p in params],
             lr=self.hparams.lr,
-            foreach=True,
+            **fused_kernel(self),
         )
