@@ -1,9 +1,9 @@
 # Stochastic FrozenLake 4x4 (paper Fig. 2b): every method x the probability p of moving in the
 # intended direction (data and evaluation env follow p), 5 seeds. 6 x 6 x 5 = 180 trials; the
 # value stage is shared by vdt, iql, d2t2-n and d2t2 of the same p and seed. Budgets: the
-# experiment's defaults (conf/stage/*.yaml). Not run here at these budgets: the measured
-# comparison in docs/results.md is `benchmarks/methods.py` (reduced budgets, DT(t) and the
-# hindsight variants included, a new dataset per seed).
+# experiment's defaults, which docs/results.md measures with `benchmarks/methods.py` (DT(t)
+# and the hindsight variants included, a new dataset per seed); this sweep is the same grid as
+# Ray Tune trials with MLflow child runs.
 description: FrozenLake methods x p, 5 seeds, % of the exact optimal success probability
 experiment: frozenlake-d2t2
 fixed:

@@ -16,6 +16,7 @@ description: >-
 experiment: tailgate-d2t2
 design: one-factor
 fixed:
+  size: paper                              # the paper-sized models the appendix tables had
   stages.policy.params.n_embd: 64          # divisible by 4, 8 and 16 heads
   stages.policy.params.warmup_steps: 20
   stages.guidance.params.warmup_steps: 20

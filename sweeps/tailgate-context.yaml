@@ -4,6 +4,7 @@
 description: Appendix Table 8 - data.context_length, 3 seeds, reduced budgets
 experiment: tailgate-d2t2
 fixed:
+  size: paper                              # the paper-sized models the appendix tables had
   stages.policy.params.n_embd: 64          # divisible by 4, 8 and 16 heads
   stages.policy.params.warmup_steps: 20
   stages.guidance.params.warmup_steps: 20
