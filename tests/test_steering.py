@@ -136,6 +136,9 @@ class _Value:
     def q_value(self, observations, actions, timesteps=None, previous=None):
         return self.q[actions]
 
+    def q_values(self, observations, timesteps=None, previous=None):
+        return self.q.expand(len(observations), -1)
+
 
 def _act(guidance, q):
     actor = SteeringActor(_Policy(), guidance, _Value(q), num_envs=2)
