@@ -242,3 +242,40 @@ def test_smoke_also_shrinks_what_the_recipe_says_and_an_override_still_wins():
     assert mine.data.recipe_params["ref_episodes"] == 5
     assert "ref_episodes" not in resolve_config("tailgate-d2t2").data.recipe_params
     assert not any("recipe_params" in k for k in smoke_overrides("gambling-d2t2"))
+
+
+def test_a_new_actor_setting_retrains_nothing_and_is_what_the_bundle_evaluates(tmp_path, capsys):
+    first = run_pipeline("gambling-d2t2-steer-n", smoke=True, home=tmp_path, progress=False)
+    changed = run_pipeline(
+        "gambling-d2t2-steer-n",
+        ["actor.q_margin=0.5", "actor.select=argmax"],
+        smoke=True,
+        home=tmp_path,
+        progress=False,
+    )
+    assert all(r.cached for r in changed.stages.values())
+    assert {n: r.key for n, r in changed.stages.items()} == {
+        n: r.key for n, r in first.stages.items()
+    }
+    assert changed.bundle_path != first.bundle_path  # the first bundle is not overwritten
+    assert load_bundle(first.bundle_path).actor.select == "q"
+    assert load_bundle(changed.bundle_path).manifest["actor"]["q_margin"] == 0.5
+    assert changed.evaluation.config["actor"]["select"] == "argmax"
+    assert first.evaluation.config["actor"]["select"] == "q"
+
+    # `d2t2 evaluate --actor` over the recorded settings; a wrong name is one line, exit 2
+    argv = ["evaluate", str(first.bundle_path), "--episodes", "2", "--no-plots", "--no-progress"]
+    assert main([*argv, "--actor", "q_margin=0.25", "--json", "--out", str(tmp_path / "e")]) == 0
+    evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert evaluated["config"]["actor"]["q_margin"] == 0.25
+    assert main([*argv, "--actor", "margin=1"]) == 2
+    assert "actor.margin: not an actor setting" in capsys.readouterr().err
+
+    # a bundle from before the actor: section, its settings among g_zeta's params, still loads
+    manifest_path = first.bundle_path / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    del manifest["actor"]
+    manifest["modules"]["guidance"]["hparams"].update(select="q", min_prob=0.3)
+    manifest_path.write_text(json.dumps(manifest))
+    older = load_bundle(first.bundle_path)
+    assert (older.actor.min_prob, older.actor.action_min_prob) == (0.3, 1.0)

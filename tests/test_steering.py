@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from d2t2.config import load_experiment
-from d2t2.errors import ConfigError
+from d2t2.config import ActorConfig, load_experiment
+from d2t2.errors import ConfigError, ModelError
 from d2t2.evaluation.policies import SteeringActor
+from d2t2.serving.bundle import Bundle
 from d2t2.stages import PolicyStage
 from d2t2.stages.guidance import build_codebook
 from d2t2.stages.value import ValueStage, corl_reward_scale
@@ -90,13 +91,9 @@ class _Guidance:
     def __init__(self, probs, select="q", min_prob=0.05, action_min_prob=1.0, q_margin=0.0):
         self.probs = torch.tensor(probs)
         self.code_valid = torch.ones(3, dtype=torch.bool)
-        self.hparams = _Hp(
-            context_length=2,
-            min_prob=min_prob,
-            select=select,
-            action_min_prob=action_min_prob,
-            q_margin=q_margin,
-        )
+        self.hparams = _Hp(context_length=2)
+        #: the actor's settings to run it with (the experiment's ``actor:`` section)
+        self.settings = ActorConfig(select, min_prob, action_min_prob, q_margin)
 
     def codes(self):
         return torch.eye(3)
@@ -137,11 +134,11 @@ class _Value:
         return self.q[actions]
 
     def q_values(self, observations, timesteps=None, previous=None):
-        return self.q.expand(len(observations), -1)
+        return self.q.expand(len(observations), -1).clone()
 
 
 def _act(guidance, q):
-    actor = SteeringActor(_Policy(), guidance, _Value(q), num_envs=2)
+    actor = SteeringActor(_Policy(), guidance, _Value(q), num_envs=2, settings=guidance.settings)
     actor.begin(np.ones(2, dtype=bool))
     action = actor.act(torch.zeros(2, 3), torch.zeros(2, dtype=torch.long))
     return action.tolist(), actor
@@ -176,10 +173,6 @@ def test_the_policy_proposes_and_the_critic_picks_among_plausible_actions():
     # 0: every action is a candidate - the critic's greedy action, under the most probable code
     action, actor = _act(_Guidance([0.97, 0.02, 0.01], action_min_prob=0.0), q=[0.0, 1.0, 5.0])
     assert action == [2, 2] and actor.chosen.tolist() == [0, 0]
-    # a guidance stage saved before the setting existed: the greedy action only, as then
-    guidance = _Guidance([0.97, 0.02, 0.01], action_min_prob=0.0)
-    del guidance.hparams["action_min_prob"]
-    assert _act(guidance, q=[0.0, 1.0, 5.0])[0] == [0, 0]
 
 
 def test_the_critic_overrides_the_policys_own_pick_only_by_more_than_q_margin():
@@ -243,10 +236,29 @@ def test_tailgate_steering_weights_its_policy_and_a_method_without_a_critic_cann
 
 def test_frozenlake_steering_keeps_the_policys_pick_on_ties_and_reads_the_whole_support():
     for method in ("d2t2-steer-n", "d2t2-steer"):
-        guidance = load_experiment(f"frozenlake-{method}").stages["guidance"].params
-        assert guidance["head"] == "codebook"
-        assert guidance["q_margin"] == 0.01 and guidance["action_min_prob"] == 0.0
-    # the paper's D2T2 on the same task has no actor settings of ours
-    assert "q_margin" not in load_experiment("frozenlake-d2t2").stages["guidance"].params
+        cfg = load_experiment(f"frozenlake-{method}")
+        assert cfg.stages["guidance"].params["head"] == "codebook"
+        assert cfg.actor.q_margin == 0.01 and cfg.actor.action_min_prob == 0.0
+    # the actor's settings are no stage's parameters: g_zeta's cache key does not hold them
+    assert "q_margin" not in load_experiment("frozenlake-d2t2-steer-n").stages["guidance"].params
+    assert load_experiment("frozenlake-d2t2").actor == ActorConfig()
+    with pytest.raises(ConfigError, match=r"actor\.q_margin: must be >= 0"):
+        load_experiment("frozenlake-d2t2-steer-n", {"actor.q_margin": -0.1})
     with pytest.raises(ConfigError, match="q_margin"):
-        load_experiment("frozenlake-d2t2-steer-n", {"stages.guidance.params.q_margin": -0.1})
+        load_experiment("frozenlake-d2t2-steer-n", {"stages.guidance.params.q_margin": 0.1})
+
+
+def test_actor_settings_override_what_a_bundle_recorded_and_older_bundles_keep_theirs(tmp_path):
+    recorded = Bundle(tmp_path, {"actor": {"q_margin": 0.01, "action_min_prob": 0.0}})
+    assert recorded.actor == ActorConfig(q_margin=0.01, action_min_prob=0.0)
+    assert recorded.actor.with_overrides({"q_margin": 0.5}).q_margin == 0.5
+    with pytest.raises(ConfigError, match=r"actor\.margin: not an actor setting"):
+        recorded.actor.with_overrides({"margin": 0.5})
+    with pytest.raises(ConfigError, match=r"actor\.select: must be one of q, argmax"):
+        recorded.actor.with_overrides({"select": "best"})
+    # a bundle from before the actor: section: its guidance module's params, and where one
+    # was absent what its actor did then (the greedy action only, no margin)
+    older = Bundle(tmp_path, {}, legacy_actor={"select": "q", "min_prob": 0.2})
+    assert older.actor == ActorConfig(min_prob=0.2, action_min_prob=1.0, q_margin=0.0)
+    with pytest.raises(ModelError, match=r"manifest.json: actor\.q_margin"):
+        _ = Bundle(tmp_path, {"actor": {"q_margin": -1}}).actor

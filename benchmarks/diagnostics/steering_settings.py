@@ -9,8 +9,8 @@ FrozenLake").
 For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
 ``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION as that script
 does, then evaluates the *same* bundle on that script's evaluation episodes once per setting
-``q_margin:action_min_prob[:min_prob]`` (the steering actor's, docs/methods.md; ``min_prob``
-defaults to the bundle's) and prints the success rate
+``q_margin:action_min_prob[:min_prob]`` (the experiment's ``actor:`` settings, docs/methods.md;
+``min_prob`` defaults to the bundle's) and prints the success rate
 (PointMaze: the normalised score; Tailgate and gambling: the mean return) per seed and the
 mean over seeds. The settings are applied at evaluation only,
 so the policy and g_zeta are the same for every setting; the method's config values are what the
@@ -23,7 +23,6 @@ state). ``--quick``: ``--smoke`` budgets in a temporary folder (tests/test_bench
 """
 
 import sys
-from contextlib import contextmanager
 
 from bench_setup import bench_methods, headline_score, quick_mode, use_bench_home
 
@@ -31,26 +30,13 @@ QUICK = quick_mode()
 use_bench_home()
 methods = bench_methods()
 
-from d2t2.evaluation import policies  # noqa: E402
 from d2t2.pipeline import run_pipeline  # noqa: E402
 
 
-@contextmanager
 def actor_settings(q_margin: float, action_min_prob: float, min_prob: float | None = None):
-    """Every SteeringActor built inside takes these settings instead of its bundle's."""
-    build = policies.SteeringActor.__init__
-
-    def patched(self, *args, **kwargs):
-        build(self, *args, **kwargs)
-        self.q_margin, self.action_min_prob = q_margin, action_min_prob
-        if min_prob is not None:
-            self.min_prob = min_prob
-
-    policies.SteeringActor.__init__ = patched
-    try:
-        yield
-    finally:
-        policies.SteeringActor.__init__ = build
+    """The ``actor`` overrides of one setting (the bundle's own ``min_prob`` unless given)."""
+    out = {"q_margin": q_margin, "action_min_prob": action_min_prob}
+    return out if min_prob is None else {**out, "min_prob": min_prob}
 
 
 def main() -> None:
@@ -75,8 +61,9 @@ def main() -> None:
         )
         rows[seed] = {}
         for setting in settings:
-            with actor_settings(*setting):
-                metrics = methods.evaluate_combo(result.bundle_path, task, seed, QUICK).metrics
+            actor = actor_settings(*setting)
+            metrics = methods.evaluate_combo(result.bundle_path, task, seed, QUICK, actor=actor)
+            metrics = metrics.metrics
             rows[seed][" / ".join(f"{x:g}" for x in setting)] = round(
                 metrics[headline_score(task)], 3
             )

@@ -13,9 +13,10 @@
 #   the same stages; docs/methods.md, "Ties and the support on FrozenLake").
 extends: frozenlake
 method: d2t2-steer-n
+actor:
+  q_margin: 0.01
+  action_min_prob: 0.0
 stages:
   guidance:
     params:
       head: codebook
-      q_margin: 0.01
-      action_min_prob: 0.0

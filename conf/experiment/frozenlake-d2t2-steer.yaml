@@ -2,12 +2,13 @@
 # (measured there, without the VAE).
 extends: frozenlake
 method: d2t2-steer
+actor:
+  q_margin: 0.01
+  action_min_prob: 0.0
 stages:
   guidance:
     params:
       head: codebook
-      q_margin: 0.01
-      action_min_prob: 0.0
   latent:
     params:
       input_column: guidance_code

@@ -229,10 +229,24 @@ def _evaluate_args(p: argparse.ArgumentParser) -> None:
             "policy or guidance model has more than one layer, else cache"
         ),
     )
+    _actor_flag(p)
     p.add_argument("--out", default=None, help="results folder (default under $D2T2_HOME)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _json_flag(p)
+
+
+def _actor_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--actor",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=(
+            "ours: a steering actor setting over the bundle's (repeatable; select, min_prob, "
+            "action_min_prob, q_margin), e.g. --actor q_margin=0.02; nothing is retrained"
+        ),
+    )
 
 
 def _parse_grid(text: str | None) -> list[float] | None:
@@ -271,6 +285,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         rtg_target=args.rtg_target,
         rtg_grid=_parse_grid(args.rtg_grid),
         mode=args.mode,
+        actor=parse_overrides(args.actor, "--actor"),
         progress=not args.no_progress,
     )
     name = bundle.manifest.get("experiment") or bundle.path.name
@@ -357,6 +372,7 @@ def _worker_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=None, metavar="N")
     p.add_argument("--num-envs", type=int, default=None, metavar="M", help="parallel envs")
     p.add_argument("--seed", type=int, default=None, metavar="S")
+    _actor_flag(p)
     p.add_argument(
         "--promote-best",
         default=None,
@@ -373,6 +389,7 @@ def _worker_args(p: argparse.ArgumentParser) -> None:
 
 
 def _worker(args: argparse.Namespace) -> int:
+    from d2t2.config import parse_overrides
     from d2t2.worker import run_worker, summary
 
     outcomes = run_worker(
@@ -383,6 +400,7 @@ def _worker(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         num_envs=args.num_envs,
         seed=args.seed,
+        actor=parse_overrides(args.actor, "--actor"),
         promote_best=args.promote_best,
         metric=args.metric,
         progress=not args.no_progress,

@@ -1,6 +1,6 @@
 """``d2t2 fit``: any single stage through LightningCLI (fit / validate / test).
 
-    d2t2 fit --config conf/fit/frozenlake-value.yaml
+    d2t2 fit --config .d2t2/stages/value/<key>/fit.yaml     # what `d2t2 run` wrote
     d2t2 fit --config my.yaml --trainer.max_steps 200 --model.init_args.lr 1e-3
     d2t2 fit validate --config my.yaml --ckpt_path last
     d2t2 fit --model PolicyStage --print_config

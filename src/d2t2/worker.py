@@ -67,6 +67,8 @@ class EvaluationSettings:
     episodes: int = EvaluationConfig.episodes
     num_envs: int = EvaluationConfig.num_envs
     seed: int = EvaluationConfig.seed
+    #: ours' steering actor settings over each bundle's own, ``((name, value), ...)``
+    actor: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.num_envs < 1:
@@ -74,14 +76,16 @@ class EvaluationSettings:
 
     @property
     def hash(self) -> str:
-        return config_hash("d2t2-evaluation", dataclasses.asdict(self))
+        fields = dataclasses.asdict(self)
+        if not self.actor:  # the hash of every result from before actor settings
+            del fields["actor"]
+        return config_hash("d2t2-evaluation", fields)
 
 
-def resolve_settings(
-    version_tags: dict[str, str], overrides: dict[str, int | None]
-) -> EvaluationSettings:
+def resolve_settings(version_tags: dict[str, str], overrides: dict[str, Any]) -> EvaluationSettings:
     """The worker's options where given, else the evaluation config the version was trained
-    with (as ``d2t2 evaluate`` does), else the :class:`EvaluationConfig` defaults."""
+    with (as ``d2t2 evaluate`` does), else the :class:`EvaluationConfig` defaults; ``actor``
+    settings only where given (a bundle's own are in its manifest)."""
     try:
         trained = json.loads(version_tags.get(tracking.EVALUATION_CONFIG, "{}"))
     except json.JSONDecodeError:
@@ -92,7 +96,8 @@ def resolve_settings(
         if given is None:
             given = trained.get(name, getattr(EvaluationConfig, name))
         values[name] = int(given)
-    return EvaluationSettings(**values)
+    actor = tuple(sorted((overrides.get("actor") or {}).items()))
+    return EvaluationSettings(**values, actor=actor)
 
 
 @dataclass
@@ -122,6 +127,7 @@ def run_worker(
     episodes: int | None = None,
     num_envs: int | None = None,
     seed: int | None = None,
+    actor: dict[str, Any] | None = None,
     promote_best: str | None = None,
     metric: str = "return_mean",
     progress: bool = False,
@@ -130,10 +136,16 @@ def run_worker(
     max_passes: int | None = None,
 ) -> list[Outcome]:
     """One pass over the versions (``poll=None``), or a pass every ``poll`` seconds until
-    interrupted (or ``max_passes``). Returns the outcomes of the last pass."""
+    interrupted (or ``max_passes``). Returns the outcomes of the last pass. ``actor``: ours'
+    steering actor settings over each bundle's (other methods' versions evaluate without them,
+    under the same settings hash)."""
     if alias is not None and all_versions:
         raise ConfigError("--alias and --all-versions exclude each other")
-    overrides = {"episodes": episodes, "num_envs": num_envs, "seed": seed}
+    if actor:
+        from d2t2.config import ActorConfig
+
+        ActorConfig().with_overrides(actor, "--actor")  # a bad name fails before any version
+    overrides = {"episodes": episodes, "num_envs": num_envs, "seed": seed, "actor": actor}
     tracking.check_reachable()
     # An alias is resolved once, here: moving it later (even by --promote-best) changes
     # nothing for this worker.
@@ -153,7 +165,7 @@ def run_worker(
 
 def evaluate_version(
     ref: VersionRef,
-    overrides: dict[str, int | None] | None = None,
+    overrides: dict[str, Any] | None = None,
     progress: bool = False,
     stale_after: float = STALE_AFTER_S,
     echo: Callable[[str], None] = print,
@@ -280,12 +292,17 @@ def _evaluate(
 ) -> tuple[dict[str, float], str]:
     """Run the evaluation engine; its numeric metrics and config hash. Files go to out_dir."""
     from d2t2.evaluation import evaluate_bundle, write_results
+    from d2t2.evaluation.policies import bundle_method
+    from d2t2.serving.bundle import load_bundle
 
+    loaded = load_bundle(bundle)
+    steering = bundle_method(loaded).actor == "steering"
     result = evaluate_bundle(
-        bundle,
+        loaded,
         episodes=settings.episodes,
         num_envs=settings.num_envs,
         seed=settings.seed,
+        actor=dict(settings.actor) if steering else None,
         progress=progress,
     )
     write_results(result, out_dir)
@@ -319,7 +336,7 @@ def _identity() -> str:
 
 def promote_best_version(
     names: Sequence[str],
-    overrides: dict[str, int | None],
+    overrides: dict[str, Any],
     alias: str,
     metric: str = "return_mean",
     echo: Callable[[str], None] = print,

@@ -18,6 +18,7 @@ from d2t2.config.load import (
     validate_stage_params,
 )
 from d2t2.config.schema import (
+    ActorConfig,
     DataConfig,
     EnvConfig,
     EvaluationConfig,
@@ -31,6 +32,7 @@ __all__ = [
     "KINDS",
     "DataConfig",
     "EnvConfig",
+    "ActorConfig",
     "EvaluationConfig",
     "ExperimentConfig",
     "StageConfig",

@@ -12,7 +12,8 @@ dicts.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from d2t2.home import NAME_PATTERN
@@ -157,6 +158,59 @@ class EvaluationConfig:
         return out
 
 
+ACTOR_SELECTS = ("q", "argmax")
+
+
+@dataclass
+class ActorConfig:
+    """How ours' steering actor acts (:class:`d2t2.evaluation.policies.SteeringActor`,
+    docs/methods.md): evaluation settings, not training ones - no stage reads them, so changing
+    one re-evaluates a trained pipeline without retraining anything. Other methods ignore them.
+
+    ``select``: ``q`` (the critic picks among the candidate codes) or ``argmax`` (the most
+    probable code); ``min_prob``: a code is a candidate from this probability under g_zeta (the
+    most probable always is); ``action_min_prob``: discrete actions, the critic picks among the
+    actions the guided policy gives at least this (0: every action, 1: its greedy one only);
+    ``q_margin``: the critic overrides the policy's own pick only by more than this (the
+    return's units)."""
+
+    select: str = "q"
+    min_prob: float = 0.05
+    action_min_prob: float = 0.1
+    q_margin: float = 0.0
+
+    def problems(self) -> dict[str, str]:
+        out = {}
+        if self.select not in ACTOR_SELECTS:
+            out["select"] = f"must be one of {', '.join(ACTOR_SELECTS)}, got {self.select!r}"
+        for name in ("min_prob", "action_min_prob"):
+            value = getattr(self, name)
+            if not (_number(value) and 0.0 <= value <= 1.0):
+                out[name] = f"must be in [0, 1], got {value!r}"
+        if not (_number(self.q_margin) and self.q_margin >= 0.0):
+            out["q_margin"] = f"must be >= 0, got {self.q_margin!r}"
+        return out
+
+    def with_overrides(self, overrides: Mapping[str, Any], where: str = "actor") -> ActorConfig:
+        """These settings with ``overrides`` (``{name: value}``, from a bundle's manifest or a
+        command line) applied and checked; raises :class:`~d2t2.errors.ConfigError` naming
+        ``where.<name>`` for an unknown name or a bad value."""
+        from d2t2.errors import ConfigError
+
+        names = [f.name for f in fields(self)]
+        unknown = sorted(set(overrides) - set(names))
+        if unknown:
+            raise ConfigError(
+                f"{where}.{unknown[0]}: not an actor setting (one of {', '.join(names)})"
+            )
+        merged = ActorConfig(**{**asdict(self), **overrides})
+        problems = merged.problems()
+        if problems:
+            key, problem = next(iter(problems.items()))
+            raise ConfigError(f"{where}.{key}: {problem}")
+        return merged
+
+
 @dataclass
 class ExperimentConfig:
     """A whole pipeline run: ``method`` (a record of :mod:`d2t2.methods`) decides which
@@ -171,6 +225,7 @@ class ExperimentConfig:
     data: DataConfig = field(default_factory=DataConfig)
     stages: dict[str, StageConfig] = field(default_factory=dict)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
     registered_model_name: str | None = None
     description: str = ""
     #: The named model-size and budget profile: ``default`` (what the experiment's file sets:
@@ -206,6 +261,7 @@ class ExperimentConfig:
         for name, stage in self.stages.items():
             out.update(nested(f"stages.{name}", stage.problems()))
         out.update(nested("evaluation", self.evaluation.problems()))
+        out.update(nested("actor", self.actor.problems()))
         return out
 
 

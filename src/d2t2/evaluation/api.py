@@ -19,9 +19,10 @@ models); ``"auto"`` takes ``"window"`` whenever the two differ (policy or guidan
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,12 +109,21 @@ def evaluate_bundle(
     rtg_target: float | None = None,
     rtg_grid: Sequence[float] | None = None,
     mode: EvaluationMode = "auto",
+    actor: Mapping[str, Any] | None = None,
     progress: bool = True,
 ) -> EvaluationResult:
     """Roll the bundle's policy out for exactly ``episodes`` episodes on ``num_envs`` parallel
-    sub-environments of its env (or ``env_id``), seeded from ``seed``; see docs/evaluation.md."""
+    sub-environments of its env (or ``env_id``), seeded from ``seed``; see docs/evaluation.md.
+    ``actor`` overrides the steering actor's settings the bundle recorded (ours only: ``{name:
+    value}`` of :class:`d2t2.config.ActorConfig`); nothing is retrained."""
     from d2t2.evaluation.metrics import compute_metrics, episode_records, frozenlake_optimum
-    from d2t2.evaluation.policies import action_spec_of, bundle_mode, make_actor, obs_dim_of
+    from d2t2.evaluation.policies import (
+        action_spec_of,
+        bundle_method,
+        bundle_mode,
+        make_actor,
+        obs_dim_of,
+    )
     from d2t2.evaluation.rollout import (
         ActionAdapter,
         ObservationAdapter,
@@ -130,6 +140,10 @@ def evaluate_bundle(
     resolved_id, kwargs, max_steps = _env_settings(bundle, env_id, env_kwargs)
     conditioning = _conditioning(bundle, rtg_target, rtg_grid)
     resolved_mode = bundle_mode(bundle, mode)
+    steering = bundle_method(bundle).actor == "steering"
+    if actor and not steering:
+        raise ConfigError(f"actor settings steer ours only; {bundle.method} has no steering actor")
+    settings = bundle.actor.with_overrides(actor or {}) if steering else None
     config = {
         "engine": ENGINE_VERSION,
         "episodes": episodes,
@@ -141,6 +155,8 @@ def evaluate_bundle(
         "conditioning": conditioning,
         "mode": resolved_mode,
     }
+    if settings is not None:
+        config["actor"] = dataclasses.asdict(settings)
 
     make = make_env_fn(resolved_id, kwargs, max_steps)
     probe = make()
@@ -157,10 +173,10 @@ def evaluate_bundle(
         envs = make_vector_env(make, num_envs)
         try:
             for target in targets:
-                actor = make_actor(bundle, num_envs, rtg_target=target, mode=mode)
+                acting = make_actor(bundle, num_envs, target, mode, settings)
                 records = run_episodes(
                     envs,
-                    actor,
+                    acting,
                     obs_adapter,
                     act_adapter,
                     episodes=episodes,

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from d2t2.conditioning import Token, previous_of_last
+from d2t2.config.schema import ActorConfig
 from d2t2.errors import ModelError
 from d2t2.evaluation.modes import EvaluationMode, resolve_mode
 from d2t2.methods import Method, get_method
@@ -274,11 +275,19 @@ class SteeringActor(Actor):
     safe action is worth the goal while time is left), its argmax is a coin flip and the policy
     knows the way.
 
-    The parameters are the guidance stage's (``min_prob``, ``action_min_prob``, ``select``,
-    ``q_margin``).
+    ``settings`` (:class:`d2t2.config.ActorConfig`, the experiment's ``actor:`` section as the
+    bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select`` and ``q_margin``.
     """
 
-    def __init__(self, policy, guidance, value, num_envs: int, latent=None) -> None:
+    def __init__(
+        self,
+        policy,
+        guidance,
+        value,
+        num_envs: int,
+        latent=None,
+        settings: ActorConfig | None = None,
+    ) -> None:
         if not getattr(guidance, "codebook_head", False):
             raise ModelError("the steering actor needs a guidance stage with head='codebook'")
         self.policy, self.guidance_model, self.value = policy, guidance, value
@@ -298,11 +307,11 @@ class SteeringActor(Actor):
         # the policy's token for each code: the code itself, or its VAE encoding (eq. 7)
         self.tokens = self.codes if latent is None else latent.encode(self.codes)
         self.valid = guidance.code_valid.clone()
-        self.min_prob = float(guidance.hparams.min_prob)
-        # a bundle from before the setting: the policy's greedy action, as its actor took
-        self.action_min_prob = float(guidance.hparams.get("action_min_prob", 1.0))
-        self.select = guidance.hparams.select
-        self.q_margin = float(guidance.hparams.get("q_margin", 0.0))
+        settings = settings or ActorConfig()
+        self.min_prob = float(settings.min_prob)
+        self.action_min_prob = float(settings.action_min_prob)
+        self.select = settings.select
+        self.q_margin = float(settings.q_margin)
         #: the chosen code's index per row at the last step (diagnostics)
         self.chosen: torch.Tensor | None = None
 
@@ -402,9 +411,14 @@ def bundle_mode(bundle, mode: EvaluationMode = "auto") -> str | None:
 
 
 def make_actor(
-    bundle, num_envs: int, rtg_target: float | None = None, mode: EvaluationMode = "auto"
+    bundle,
+    num_envs: int,
+    rtg_target: float | None = None,
+    mode: EvaluationMode = "auto",
+    settings: ActorConfig | None = None,
 ) -> Actor:
-    """The actor of ``bundle``'s method; ``rtg_target`` is required for DT only."""
+    """The actor of ``bundle``'s method; ``rtg_target`` is required for DT only; ``settings``
+    (ours only) default to the bundle's own (:attr:`d2t2.serving.bundle.Bundle.actor`)."""
     method = bundle_method(bundle)
     for name in method.bundle_modules:
         _module(bundle, name)
@@ -412,7 +426,10 @@ def make_actor(
         return IQLActor(bundle.modules["value"])
     if method.actor == "steering":
         m = bundle.modules
-        return SteeringActor(m["policy"], m["guidance"], m["value"], num_envs, m.get("latent"))
+        settings = settings or bundle.actor
+        return SteeringActor(
+            m["policy"], m["guidance"], m["value"], num_envs, m.get("latent"), settings
+        )
     if method.token == "rtg" and rtg_target is None:
         raise ValueError("a return-conditioned policy needs rtg_target")
     token = Token(method.token, bundle.modules)

@@ -42,6 +42,8 @@ def manifest_for(
             "steps": store.num_steps,
         },
         "stage_keys": dict(stage_keys),
+        # how ours' steering actor acts; no stage read it, so it is not in their keys
+        "actor": to_dict(cfg.actor),
         # how each stage was trained; the bundle's weights are fp32 and evaluate in fp32
         "precision": {name: cfg.stages[name].trainer.precision for name in method.stages},
         "config": to_dict(cfg),
@@ -58,13 +60,15 @@ def export_bundle(
     home: Path,
     folder: str | None = None,
 ) -> Path:
-    """Write the bundle of ``method.bundle_modules`` under
-    ``home/bundles/<experiment>/<key of its stages and evaluation settings>`` (or ``folder``)."""
+    """Write the bundle of ``method.bundle_modules`` under ``home/bundles/<experiment>/<key of
+    its stages, evaluation and actor settings>`` (or ``folder``)."""
     from d2t2.serving.bundle import save_bundle
 
     manifest = manifest_for(experiment, cfg, method, data, stage_keys)
     deployed = {name: modules[name] for name in method.bundle_modules}
-    run_key = folder or config_hash(stage_keys, to_dict(cfg.evaluation), to_dict(cfg.env))
+    run_key = folder or config_hash(
+        stage_keys, to_dict(cfg.evaluation), to_dict(cfg.env), to_dict(cfg.actor)
+    )
     return save_bundle(inside(home, "bundles", manifest["experiment"], run_key), deployed, manifest)
 
 

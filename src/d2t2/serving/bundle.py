@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from d2t2.errors import ModelError
+from d2t2.config.schema import ActorConfig
+from d2t2.errors import ConfigError, ModelError
 from d2t2.home import NAME_PATTERN, atomic_dir
 
 BUNDLE_FORMAT = "d2t2-policy-bundle"
@@ -31,6 +32,11 @@ BUNDLE_VERSION = 1
 MANIFEST = "manifest.json"
 #: Extensions that mean pickle: a bundle holding one is refused before anything is read.
 PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".ckpt", ".bin", ".joblib")
+#: The steering actor's settings were guidance-stage parameters before the experiment's
+#: ``actor:`` section: a bundle of then has them in its guidance module's hparams, and its actor
+#: took these where one was absent (the greedy action only, no margin).
+LEGACY_ACTOR_PARAMS = ("select", "min_prob", "action_min_prob", "q_margin")
+LEGACY_ACTOR_DEFAULTS = {"action_min_prob": 1.0, "q_margin": 0.0}
 
 
 @dataclass
@@ -40,10 +46,24 @@ class Bundle:
     path: Path
     manifest: dict[str, Any]
     modules: dict[str, Any] = field(default_factory=dict)
+    #: the actor settings an older bundle kept among its guidance module's hparams
+    legacy_actor: dict[str, Any] = field(default_factory=dict)
 
     @property
     def method(self) -> str:
         return self.manifest["method"]
+
+    @property
+    def actor(self) -> ActorConfig:
+        """How the bundle's steering actor acts: the manifest's ``actor`` (since the
+        experiment's ``actor:`` section), else what an older bundle's guidance module held."""
+        recorded = self.manifest.get("actor")
+        if recorded is None:
+            recorded = {**LEGACY_ACTOR_DEFAULTS, **self.legacy_actor} if self.legacy_actor else {}
+        try:
+            return ActorConfig().with_overrides(recorded, f"{self.path / MANIFEST}: actor")
+        except ConfigError as err:
+            raise ModelError(str(err)) from None
 
     @property
     def env(self) -> dict[str, Any]:
@@ -113,6 +133,8 @@ def manifest_problem(manifest: dict[str, Any]) -> str | None:
         if k in ("ref_min_score", "ref_max_score", "return_max", "return_mean")
     ):
         return "dataset must be a mapping with numeric scores and returns"
+    if not isinstance(manifest.get("actor", {}), dict):
+        return "actor must be a mapping of the steering actor's settings"
     modules = manifest.get("modules")
     if not isinstance(modules, dict) or not modules:
         return "the manifest lists no modules"
@@ -174,14 +196,15 @@ def load_bundle(path: str | os.PathLike[str], map_location: str = "cpu") -> Bund
     from safetensors.torch import load_file
 
     from d2t2.config.load import validate_stage_params
-    from d2t2.errors import ConfigError
     from d2t2.stages import STAGES
 
     folder = Path(path)
     manifest = read_manifest(folder)
-    modules = {}
+    modules, legacy_actor = {}, {}
     for name, entry in manifest["modules"].items():
-        kind, hparams = entry.get("kind"), entry.get("hparams", {})
+        kind, hparams = entry.get("kind"), dict(entry.get("hparams", {}))
+        if kind == "guidance":
+            legacy_actor.update({k: hparams.pop(k) for k in LEGACY_ACTOR_PARAMS if k in hparams})
         try:
             validate_stage_params(
                 kind, hparams, f"{folder / MANIFEST}: modules.{name}", derived_allowed=True
@@ -208,7 +231,7 @@ def load_bundle(path: str | os.PathLike[str], map_location: str = "cpu") -> Bund
             )
         module.eval()
         modules[name] = module
-    return Bundle(path=folder, manifest=manifest, modules=modules)
+    return Bundle(path=folder, manifest=manifest, modules=modules, legacy_actor=legacy_actor)
 
 
 def _jsonable(value: Any) -> Any:

@@ -81,9 +81,6 @@ PARAM_RULES: dict[str, tuple[Any, str]] = {
     "horizon": (lambda x: x is None or x >= 1, "must be >= 1"),
     # ours (the steering guidance stage)
     "n_codes": (_positive, "must be >= 1"),
-    "min_prob": (lambda x: 0 <= x <= 1, "must be in [0, 1]"),
-    "action_min_prob": (lambda x: 0 <= x <= 1, "must be in [0, 1]"),
-    "q_margin": (lambda x: x >= 0, "must be >= 0"),
     "adv_beta": (lambda x: x >= 0, "must be >= 0"),
     "adv_max": (_positive, "must be > 0"),
 }
@@ -91,7 +88,6 @@ PARAM_RULES: dict[str, tuple[Any, str]] = {
 PARAM_CHOICES: dict[str, tuple[str, ...]] = {
     "head": ("regression", "codebook"),
     "weighting": ("none", "advantage"),
-    "select": ("q", "argmax"),
 }
 
 
@@ -304,8 +300,8 @@ class StageModule(L.LightningModule):
     # --- training plumbing ---------------------------------------------------------------
 
     def on_fit_start(self) -> None:
-        # Adam's second moments go denormal on CPUs and make elementwise ops ~5x slower
-        # (measured in shared/REFERENCE.md); flushing them to zero changes nothing measurable.
+        # Adam's second moments go denormal on CPUs and make elementwise ops several times
+        # slower; flushing them to zero changes nothing measurable in the losses.
         torch.set_flush_denormal(True)
 
     def configure_gradient_clipping(

@@ -20,10 +20,9 @@ actually pursued from such histories, instead of their mean (which no training t
 like: docs/methods.md, "Hindsight targets do not fix it either"); the policy is trained on the
 codebook entry of its own G_t (label ``guidance_code``), so training and evaluation tokens are
 the same finite set. The steering actor (:class:`d2t2.evaluation.policies.SteeringActor`) picks
-among the codes with probability >= ``min_prob`` by the critic's Q of the action each one makes
-the policy take (``select="q"``), or takes the most probable one (``select="argmax"``); with
-discrete actions it picks among the actions the policy gives >= ``action_min_prob`` (0:
-every action), and it overrides the policy's own pick only by more than ``q_margin`` of Q.
+among the likely codes by the critic's Q of the action each one makes the policy take; how it
+picks is the experiment's ``actor:`` section (:class:`d2t2.config.ActorConfig`), read at
+evaluation only, so it is no parameter of this stage.
 
 ``weighting="advantage"`` weights each step's loss by ``min(exp(adv_beta * A), adv_max)`` with
 A = Q(s_t, a_t) - V(s_t) from the value stage (label columns ``q_value``, ``value``),
@@ -51,7 +50,7 @@ from d2t2.stages.common import (
     masked_mean,
 )
 
-HEADS, WEIGHTINGS, SELECTS = (PARAM_CHOICES[k] for k in ("head", "weighting", "select"))
+HEADS, WEIGHTINGS = (PARAM_CHOICES[k] for k in ("head", "weighting"))
 #: rows of the targets k-means reads (a uniform subsample beyond this)
 KMEANS_ROWS = 20_000
 
@@ -107,10 +106,6 @@ class GuidanceStage(TransformerStage):
         weighting: str = "none",
         adv_beta: float = 1.0,
         adv_max: float = 100.0,
-        select: str = "q",
-        min_prob: float = 0.05,
-        action_min_prob: float = 0.1,
-        q_margin: float = 0.0,
         codebook_seed: int = 0,
         lr: float = 1e-4,
         weight_decay: float = 1e-4,
@@ -123,7 +118,6 @@ class GuidanceStage(TransformerStage):
         for name, value, allowed in (
             ("head", head, HEADS),
             ("weighting", weighting, WEIGHTINGS),
-            ("select", select, SELECTS),
         ):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
