@@ -407,3 +407,15 @@ def test_a_claim_is_a_compare_and_set_on_the_server(mlflow_server, monkeypatch):
         (1, "run-a"),
         (2, held[0].run_id),
     ]
+
+
+def test_actor_settings_name_their_own_results_and_leave_the_old_hash_alone():
+    from d2t2.home import config_hash
+    from d2t2.worker import resolve_settings
+
+    plain = resolve_settings({}, {"episodes": 5})
+    # the hash of a result from before the worker took actor settings
+    assert plain.hash == config_hash("d2t2-evaluation", dict(episodes=5, num_envs=10, seed=10_000))
+    steered = resolve_settings({}, {"episodes": 5, "actor": {"q_margin": 0.5}})
+    assert steered.hash != plain.hash and steered.record()["actor"] == (("q_margin", 0.5),)
+    assert "actor" not in plain.record()

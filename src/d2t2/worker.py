@@ -74,12 +74,17 @@ class EvaluationSettings:
         if self.episodes < 1 or self.num_envs < 1:
             raise ConfigError("evaluation needs at least one episode and one environment")
 
+    def record(self) -> dict[str, Any]:
+        """The settings as logged and hashed: without ``actor`` when none is given, so a result
+        from before actor settings keeps its hash."""
+        fields = dataclasses.asdict(self)
+        if not self.actor:
+            del fields["actor"]
+        return fields
+
     @property
     def hash(self) -> str:
-        fields = dataclasses.asdict(self)
-        if not self.actor:  # the hash of every result from before actor settings
-            del fields["actor"]
-        return config_hash("d2t2-evaluation", fields)
+        return config_hash("d2t2-evaluation", self.record())
 
 
 def resolve_settings(version_tags: dict[str, str], overrides: dict[str, Any]) -> EvaluationSettings:
@@ -144,7 +149,7 @@ def run_worker(
     if actor:
         from d2t2.config import ActorConfig
 
-        ActorConfig().with_overrides(actor, "--actor")  # a bad name fails before any version
+        ActorConfig().with_overrides(actor)  # a bad name fails before any version
     overrides = {"episodes": episodes, "num_envs": num_envs, "seed": seed, "actor": actor}
     tracking.check_reachable()
     # An alias is resolved once, here: moving it later (even by --promote-best) changes
@@ -241,7 +246,7 @@ def _claim_and_evaluate(
 ) -> Outcome:
     me = _identity()
     run_id = tracking.start_evaluation_run(
-        ref, settings.hash, dataclasses.asdict(settings), {"d2t2.worker": me}
+        ref, settings.hash, settings.record(), {"d2t2.worker": me}
     )
     try:
         held = tracking.claim(ref, settings.hash, attempt, run_id)
@@ -323,7 +328,7 @@ def _done_tags(
     tags = {
         keys.run_id: run_id,
         keys.error: "",
-        keys.config: json.dumps(dataclasses.asdict(settings), sort_keys=True),
+        keys.config: json.dumps(settings.record(), sort_keys=True),
     }
     tags.update({keys.prefix + k: f"{metrics[k]:.6g}" for k in HEADLINE if k in metrics})
     tags[keys.status] = "done"  # last: "done" implies the results are already on the version
