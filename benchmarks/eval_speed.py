@@ -31,7 +31,6 @@ JSON object as the last line; its top-level ratios are Hopper's with the largest
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -42,6 +41,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_output import write_result  # noqa: E402
 
 TASKS = {
     # env id: (obs_dim, act_dim, return_scale, rtg target, max_timestep)
@@ -367,12 +367,7 @@ def main() -> None:
         "machine": platform.machine(),
         "date": time.strftime("%Y-%m-%d"),
     }
-    if args.out or not args.quick:
-        out = Path(args.out or "benchmarks/results/eval_speed.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(result))
+    write_result(result, "eval_speed.json", args)
 
 
 if __name__ == "__main__":

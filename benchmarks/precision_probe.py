@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import time
-from pathlib import Path
 
 import torch
 
+from bench_output import write_result  # noqa: E402
 from d2t2.hardware import native_bf16
 from d2t2.nn.transformer import TrajectoryTransformer
 
@@ -96,10 +95,7 @@ def main() -> None:
                 row[name] = updates_per_s(context, sample, layers, bf16, args.updates)
             result["rows"].append(row)
             print(f"| {context} | {layers} | {sample} | {row['fp32']:.1f} | {row['bf16']:.1f} |")
-    if args.out or not args.quick:
-        out = Path(args.out or "benchmarks/results/precision_probe.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
+    write_result(result, "precision_probe.json", args)
 
 
 if __name__ == "__main__":

@@ -21,16 +21,13 @@ Prints a table and writes ``benchmarks/results/profile_EXPERIMENT.json`` (or ``-
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
-
+from bench_output import write_result  # noqa: E402
 
 #: where a run writes: pointed at a fresh folder by :func:`fresh_home`
 RUN_ENV = ("D2T2_HOME", "MINARI_DATASETS_PATH", "MLFLOW_TRACKING_URI", "D2T2_OFFLINE")
@@ -257,11 +254,7 @@ def main() -> None:
         fits = sum(split.values())
         cells = ", ".join(f"{k} {v:.1f} s ({v / max(fits, 1e-9):.0%})" for k, v in split.items())
         print(f"  {t} thread(s): {cells}")
-    if args.out or not args.quick:
-        path = Path(args.out) if args.out else RESULTS / f"profile_{args.experiment}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(out, indent=2))
-        print(f"\nwrote {path}")
+    write_result(out, f"profile_{args.experiment}.json", args)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench_output import write_result  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 MARKER = "<!-- ci:main -->"
 
@@ -157,13 +159,7 @@ def main() -> None:
             f"\nREADME quick start `{q['command']}`: {q['whole_seconds']:.0f} s in all, "
             f"{q['install_seconds']:.0f} s of it the install"
         )
-    if args.out or not args.quick:
-        out = Path(args.out or ROOT / "benchmarks" / "results" / "run_time.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"\nwrote {out}")
-    if args.json:
-        print(json.dumps(result))
+    write_result(result, "run_time.json", args)
 
 
 if __name__ == "__main__":

@@ -43,14 +43,14 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import os
 import statistics
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
+
+from bench_output import write_result  # noqa: E402
 
 
 def synthetic_arrays(steps: int, episode_length: int, obs_dim: int, act_dim: int) -> dict:
@@ -521,12 +521,7 @@ def main() -> None:
         f"analytic {', '.join(f'{k} {v / 1e6:.1f}M' for k, v in analytic.items())}; "
         f"load averages {loads[0]} -> {loads[-1]}"
     )
-    if args.out or not args.quick:
-        out = Path(args.out or "benchmarks/results/train_speed.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(result))
+    write_result(result, "train_speed.json", args)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,6 @@ To compare another checkout (before / after a change), put its sources first:
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -43,10 +42,9 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_output import write_result  # noqa: E402
 from profile_run import fresh_home  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
 STAGES = ("value", "guidance", "latent", "policy")
 aten = torch.ops.aten
 MATMULS = {aten.mm.default, aten.addmm.default, aten.bmm.default, aten.baddbmm.default}
@@ -271,13 +269,7 @@ def main() -> None:
                 f"| {r['achieved_gflops']:.1f} | {r['gemm_ms_per_update']:.2f} "
                 f"| {r['gemm_gflops_at_shapes']:.1f} | {r['update_over_gemm']:.2f}x |"
             )
-    path = Path(args.out) if args.out else RESULTS / "update_profile.json"
-    if not args.quick or args.out:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"\nwrote {path}")
-    if args.json:
-        print(json.dumps(out))
+    write_result(out, "update_profile.json", args)
 
 
 if __name__ == "__main__":

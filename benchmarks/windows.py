@@ -13,12 +13,12 @@ array bytes and the RSS before the dataset was built (Python + numpy + torch + L
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
-from pathlib import Path
 
 import numpy as np
+
+from bench_output import write_result  # noqa: E402
 
 
 def rss_mib() -> float:
@@ -119,12 +119,7 @@ def main() -> None:
     print(f"{'metric':<40}{'value':>16}")
     for key, value in result.items():
         print(f"{key:<40}{value:>16,.2f}" if isinstance(value, float) else f"{key:<40}{value:>16}")
-    if args.out or not args.quick:
-        out = Path(args.out or "benchmarks/results/windows.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(result))
+    write_result(result, "windows.json", args)
 
 
 if __name__ == "__main__":

@@ -158,7 +158,7 @@ QUICK_RUNS = {
     "diagnostics/value_check.py": (["frozenlake", "0.6", "0"], "| 0 |"),
 }
 #: modules the scripts import, not scripts
-NOT_SCRIPTS = {"diagnostics/bench_setup.py"}
+NOT_SCRIPTS = {"bench_output.py", "diagnostics/bench_setup.py"}
 
 
 def test_every_benchmark_script_has_a_quick_run():
