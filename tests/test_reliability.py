@@ -32,6 +32,17 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["labels.npz"]
 
 
+def test_what_is_written_atomically_gets_the_modes_of_a_plain_write(tmp_path):
+    (tmp_path / "plain").write_text("x")
+    (tmp_path / "plain_dir").mkdir()
+    with atomic_path(tmp_path / "result.json") as tmp:
+        tmp.write_text("{}")
+    with atomic_dir(tmp_path / "bundle") as tmp:
+        (tmp / "manifest.json").write_text("{}")
+    mode = lambda name: (tmp_path / name).stat().st_mode & 0o777  # noqa: E731
+    assert mode("result.json") == mode("plain") and mode("bundle") == mode("plain_dir")
+
+
 def test_a_replaced_folder_interrupted_between_its_renames_is_put_back(tmp_path):
     bundle = tmp_path / "bundle"
     with atomic_dir(bundle) as tmp:

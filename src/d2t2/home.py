@@ -74,6 +74,18 @@ def file_lock(path: Path) -> Iterator[None]:
 # --- atomic writes -------------------------------------------------------------------------
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: tempfile makes its files 0600 and folders 0700; what is renamed into place gets the modes
+#: open() / mkdir() would have given, so a result or a bundle is as readable as any other file
+#: (read once: setting the umask to read it is not thread-safe)
+FILE_MODE, DIR_MODE = 0o666 & ~_umask(), 0o777 & ~_umask()
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
     """A temporary path beside ``path`` to write to; renamed onto ``path`` when the block ends
@@ -86,6 +98,7 @@ def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
     tmp = Path(name)
     try:
         yield tmp
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -124,6 +137,7 @@ def atomic_dir(path: Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
         yield tmp
+        os.chmod(tmp, DIR_MODE)
         if path.exists():
             shutil.rmtree(old, ignore_errors=True)
             os.replace(path, old)
