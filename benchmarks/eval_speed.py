@@ -73,12 +73,12 @@ MODES = ("window", "cache")
 
 
 def time_ours(policy, env_id, episodes, num_envs, target, mode):
+    from d2t2.actors import TransformerActor
     from d2t2.conditioning import Token
-    from d2t2.evaluation.policies import TransformerActor
+    from d2t2.envs.make import make_env_fn
     from d2t2.evaluation.rollout import (
         ActionAdapter,
         ObservationAdapter,
-        make_env_fn,
         make_vector_env,
         run_episodes,
     )
@@ -106,7 +106,8 @@ def time_ours(policy, env_id, episodes, num_envs, target, mode):
 def time_env_only(env_id, episodes, num_envs, kwargs=None, seed=0):
     """The same schedule as the engine (DISABLED autoreset, per-episode seeds), a fixed action
     (zeros; discrete: action 0)."""
-    from d2t2.evaluation.rollout import episode_seed, make_env_fn, make_vector_env
+    from d2t2.envs.make import make_env_fn
+    from d2t2.evaluation.rollout import episode_seed, make_vector_env
 
     envs = make_vector_env(make_env_fn(env_id, kwargs or {}, None), num_envs)
     space = envs.single_action_space
@@ -188,7 +189,7 @@ def time_naive(policy, env_id, episodes, context, target):
 
 def bench_task(env_id, args) -> list[dict]:
     """One row per ``num_envs`` setting; the naive loop (batch 1 by definition) runs once."""
-    from d2t2.evaluation.modes import resolve_mode
+    from d2t2.actors.modes import resolve_mode
     from d2t2.evaluation.rollout import one_thread
 
     obs_dim, act_dim, scale, target, max_t = TASKS[env_id]

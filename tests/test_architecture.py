@@ -23,7 +23,10 @@ LAYERS = [
     ("d2t2.collect", "d2t2.conditioning"),
     ("d2t2.stages",),
     ("d2t2.config",),
-    ("d2t2.serving", "d2t2.evaluation"),
+    ("d2t2.bundle", "d2t2.actors"),
+    # serving and evaluation run the same actors and never import each other
+    ("d2t2.serving",),
+    ("d2t2.evaluation",),
     ("d2t2.tracking",),
     ("d2t2.pipeline", "d2t2.worker"),
     ("d2t2.sweep", "d2t2.fit"),
@@ -194,3 +197,46 @@ def test_a_broken_record_is_refused():
         Method("x", "", ("policy",), "ours", token="q")
     with pytest.raises(ValueError, match="policy"):
         Method("x", "", ("value",), "ours", token="value")
+
+
+def test_serving_and_evaluation_never_import_each_other():
+    crossing = [
+        f"{m} imports {d}"
+        for m, deps in module_graph().items()
+        for d in sorted(deps)
+        if {m.split(".")[:2][-1], d.split(".")[:2][-1]} == {"serving", "evaluation"}
+    ]
+    assert crossing == []
+
+
+@pytest.mark.parametrize("kind", TOKEN_KINDS)
+def test_the_policy_embeds_every_token_kind_as_its_record_says(kind):
+    from d2t2.methods import TOKENS
+    from d2t2.stages import PolicyStage
+
+    latent_dim = 3 if TOKENS[kind].width == "latent" else None
+    policy = PolicyStage(
+        5, 2, True, conditioning=kind, cond_dim=latent_dim, n_embd=8, n_layer=1, n_head=1
+    )
+    assert policy.column == TOKENS[kind].column
+    assert policy.hparams.cond_dim == TOKENS[kind].size(5, latent_dim)
+
+
+def test_the_command_line_builds_without_torch():
+    import subprocess
+
+    code = "import sys, d2t2.cli; d2t2.cli.build_parser(); assert 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_no_module_over_600_lines_and_no_function_over_80():
+    long_modules, long_functions = [], []
+    for path in sorted((SRC / "d2t2").rglob("*.py")):
+        text = path.read_text()
+        if text.count("\n") > 600:
+            long_modules.append(str(path.relative_to(SRC)))
+        for node in ast.walk(ast.parse(text)):
+            is_function = isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+            if is_function and node.end_lineno - node.lineno + 1 > 80:
+                long_functions.append(f"{path.relative_to(SRC)}:{node.name}")
+    assert long_modules == [] and long_functions == []

@@ -14,12 +14,11 @@ import numpy as np
 import pytest
 import torch
 
+from d2t2.actors import History, make_actor, policy_inputs, predict_actions
+from d2t2.bundle import load_bundle
 from d2t2.data import load_trajectories
-from d2t2.evaluation.policies import make_actor
 from d2t2.methods import METHODS
 from d2t2.pipeline import run_pipeline
-from d2t2.serving.bundle import load_bundle
-from d2t2.serving.predict import History, policy_inputs, predict_actions
 
 TOKENED = [
     m

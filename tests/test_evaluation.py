@@ -12,15 +12,17 @@ import pytest
 import torch
 from gymnasium import spaces
 
+from d2t2.actors import IQLActor, TransformerActor
+from d2t2.bundle import load_bundle, save_bundle
 from d2t2.cli import main
 from d2t2.conditioning import Token
 from d2t2.data.trajectories import Trajectories
 from d2t2.data.windows import gather_windows
 from d2t2.envs import FROZENLAKE_ID, GAMBLING_ID, TAILGATE_ID
 from d2t2.envs.frozenlake import optimal_success_probability
+from d2t2.envs.tasks import task_of
 from d2t2.evaluation import evaluate_bundle, write_results
-from d2t2.evaluation.metrics import compute_metrics, frozenlake_optimum
-from d2t2.evaluation.policies import IQLActor, TransformerActor
+from d2t2.evaluation.metrics import compute_metrics
 from d2t2.evaluation.rollout import (
     ActionAdapter,
     EpisodeRecord,
@@ -29,7 +31,6 @@ from d2t2.evaluation.rollout import (
     one_thread,
     run_episodes,
 )
-from d2t2.serving.bundle import load_bundle, save_bundle
 from d2t2.stages import GuidanceStage, LatentStage, PolicyStage, ValueStage
 
 
@@ -331,10 +332,11 @@ def test_metrics_return_se_normalised_and_rates():
 
 def test_frozenlake_optimum_is_value_iteration_for_the_env_map_and_p():
     env = gym.make(FROZENLAKE_ID, p=0.8, map_name="4x4")
-    p_star, desc = frozenlake_optimum(env)
-    assert p_star == pytest.approx(optimal_success_probability("4x4", 0.8, 100))
-    assert desc[0] == "SFFF"
-    assert frozenlake_optimum(gym.make(GAMBLING_ID)) is None
+    lake = task_of(FROZENLAKE_ID)
+    assert lake.optimum(env) == pytest.approx(optimal_success_probability("4x4", 0.8, 100))
+    assert lake.facts(env)["frozenlake_map"][0] == "SFFF"
+    assert task_of(GAMBLING_ID).optimum(gym.make(GAMBLING_ID)) is None
+    assert lake.optimum(gym.make("FrozenLake-v1")) is None  # gymnasium's: no known p
 
 
 # --- whole bundles -----------------------------------------------------------------------------

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import d2t2.hardware as hardware
+from d2t2.bundle import load_bundle
 from d2t2.evaluation import evaluate_bundle
 from d2t2.pipeline import run_pipeline
 from d2t2.pipeline.run import resolve_config
-from d2t2.serving.bundle import load_bundle
 
 #: gambling BC, small enough for a CPU without native bf16 (where bf16 is emulated, slowly)
 BUDGET = {

@@ -78,7 +78,7 @@ CASES = {
     "policy-rtg": (lambda: _policy("rtg"), True, {}),
     "policy-value": (lambda: _policy("value"), True, {"value": 0}),
     "policy-guidance": (lambda: _policy("guidance"), True, {"guidance": OBS}),
-    "policy-latent": (lambda: _policy("latent"), True, {"guidance": LATENT}),
+    "policy-latent": (lambda: _policy("latent"), True, {"latent": LATENT}),
     "policy-none": (lambda: _policy("none"), True, {}),
     "policy-guidance-mse": (lambda: _policy("guidance", discrete=False), False, {"guidance": OBS}),
     "policy-guidance-advantage": (

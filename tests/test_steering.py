@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from d2t2.actors import SteeringActor
+from d2t2.bundle import Bundle
 from d2t2.config import ActorConfig, load_experiment
 from d2t2.errors import ConfigError, ModelError
-from d2t2.evaluation.policies import SteeringActor
-from d2t2.serving.bundle import Bundle
 from d2t2.stages import PolicyStage
 from d2t2.stages.guidance import build_codebook
 from d2t2.stages.value import ValueStage, corl_reward_scale

@@ -37,8 +37,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from d2t2.data.windows import gather_windows
 from d2t2.errors import ModelError
-from d2t2.methods import TOKEN_KINDS
+from d2t2.methods import get_token
 
 #: Rows per forward pass when a token is computed for many steps at once.
 TOKEN_BATCH = 1024
@@ -51,10 +52,8 @@ class Token:
         """``modules``: stage modules by stage name; ``check=False`` skips the check that every
         module the kind needs is there (the latent stage encodes columns with
         :meth:`from_guidance` alone)."""
-        if kind not in TOKEN_KINDS:
-            raise ValueError(f"token kind must be one of {TOKEN_KINDS}, got {kind!r}")
-        needed = {"value": ("value",), "guidance": ("guidance",), "latent": ("guidance", "latent")}
-        for name in needed.get(kind, ()) if check else ():
+        self.spec = get_token(kind)
+        for name in self.spec.modules if check else ():
             if modules.get(name) is None:
                 raise ModelError(f"a {kind!r} token needs the {name!r} module")
         self.kind = kind
@@ -65,7 +64,7 @@ class Token:
     @property
     def context_length(self) -> int:
         """How many steps of history (ending at the token's step) the token reads."""
-        if self.kind in ("guidance", "latent"):
+        if self.spec.reads_guidance:
             return int(self.guidance.hparams.context_length)
         if self.kind == "value" and getattr(self.value, "reads_previous", False):
             return 2  # the critic reads s_{t-1} too (ValueStage previous_observation)
@@ -126,8 +125,6 @@ def in_batches(fn, n: int, batch: int = TOKEN_BATCH) -> np.ndarray:
 def step_tokens(token: Token, store, rows: np.ndarray, batch: int = TOKEN_BATCH) -> np.ndarray:
     """The token at each of the global steps ``rows`` of ``store`` (a
     :class:`~d2t2.data.Trajectories`), each from the window that ends at that step."""
-    from d2t2.data.windows import gather_windows
-
     rows = np.asarray(rows, dtype=np.int64)
     out = []
     for start in range(0, rows.shape[0], batch):

@@ -12,25 +12,71 @@ Torch-free, so config validation and ``--help`` can read it without importing mo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 from d2t2.errors import ConfigError
 
 #: Trained stages, in the order any method may run them.
 STAGE_NAMES = ("value", "guidance", "latent", "policy")
-#: What a policy's conditioning token can be (d2t2.stages.policy, d2t2.conditioning), and the
-#: label column each kind's evaluation-time token reproduces on replayed dataset episodes (DT's
-#: with each episode's own return as the target): V(s_t) is the ``value`` column, g_zeta's
-#: output the ``guidance`` column, its VAE encoding the ``latent`` column.
-TOKEN_COLUMNS: dict[str, str | None] = {
-    "none": None,
-    "rtg": "returns_to_go",
-    "value": "value",
-    "guidance": "guidance",
-    "latent": "latent",
+
+
+@dataclass(frozen=True)
+class TokenKind:
+    """One kind of conditioning token: everything the policy stage, :mod:`d2t2.conditioning`,
+    the actors and this table need to know about it, in one record.
+
+    ``column`` is the label column the evaluation-time token reproduces on replayed dataset
+    episodes (DT's with each episode's own return as the target) and the policy's default
+    training column; ``modules`` the stages that compute it at evaluation (and that a bundle
+    must therefore keep); ``width`` its size in front of each step (``scalar`` 1,
+    ``observation`` obs_dim, ``latent`` the VAE's latent_dim, ``none`` 0); ``normalisation``
+    how the policy turns the raw token into its input (``return_scale``: divided by the
+    dataset's return scale; ``observation``: the observation statistics; ``none``: as is).
+    """
+
+    name: str
+    column: str | None
+    modules: tuple[str, ...]
+    width: Literal["none", "scalar", "observation", "latent"]
+    normalisation: Literal["none", "return_scale", "observation"]
+
+    @property
+    def reads_guidance(self) -> bool:
+        """Computed from g_zeta's output (and so from its window or KV cache)."""
+        return "guidance" in self.modules
+
+    def size(self, obs_dim: int, latent_dim: int | None = None) -> int:
+        """The token's width for a policy on ``obs_dim`` observations."""
+        if self.width == "latent":
+            if latent_dim is None:
+                raise ValueError(f"a {self.name!r} token needs latent_dim (the VAE's)")
+            return int(latent_dim)
+        return {"none": 0, "scalar": 1, "observation": int(obs_dim)}[self.width]
+
+
+#: Every kind of conditioning token (d2t2.conditioning computes each): V(s_t) is the ``value``
+#: column, g_zeta's output the ``guidance`` column, its VAE encoding the ``latent`` column.
+TOKENS: dict[str, TokenKind] = {
+    t.name: t
+    for t in (
+        TokenKind("none", None, (), "none", "none"),
+        TokenKind("rtg", "returns_to_go", (), "scalar", "return_scale"),
+        TokenKind("value", "value", ("value",), "scalar", "return_scale"),
+        TokenKind("guidance", "guidance", ("guidance",), "observation", "observation"),
+        TokenKind("latent", "latent", ("guidance", "latent"), "latent", "none"),
+    )
 }
-TOKEN_KINDS = tuple(TOKEN_COLUMNS)
+TOKEN_KINDS = tuple(TOKENS)
+
+
+def get_token(kind: str) -> TokenKind:
+    try:
+        return TOKENS[kind]
+    except KeyError:
+        raise ValueError(f"token kind must be one of {TOKEN_KINDS}, got {kind!r}") from None
+
 
 Origin = Literal["baseline", "paper", "ours"]
 
@@ -43,7 +89,7 @@ class Method:
     evaluation, how :mod:`d2t2.conditioning` computes it); ``training_column`` the label column
     the policy is trained on; :attr:`evaluation_column` the label column that the evaluation
     token reproduces when dataset episodes are replayed through the evaluation path
-    (:data:`TOKEN_COLUMNS`). Where the two columns differ the method trains on a hindsight
+    (:attr:`TokenKind.column`). Where the two columns differ the method trains on a hindsight
     quantity and is steered by an estimate of it at evaluation (DT at a target return, VDT, the
     hindsight variants); where they agree, a mismatch is a bug (tests/test_conditioning.py).
     """
@@ -55,13 +101,14 @@ class Method:
     token: str | None = None  # None: no policy (IQL acts with its own actor)
     training_column: str | None = None
     #: ``steering``: ours, the code among g_zeta's likely ones whose action the critic values most
-    #: (d2t2.evaluation.policies.SteeringActor)
+    #: (d2t2.actors.SteeringActor)
     actor: Literal["transformer", "iql", "steering"] = "transformer"
     #: an ablation: run as ``method=NAME`` on a task's experiment, no ``TASK-NAME`` config
     diagnostic: bool = False
-    #: what the method's ``TASK-NAME`` experiment sets over the task's base config, as YAML
-    #: (the stage params the method cannot run without); d2t2.config.load derives it
-    experiment_yaml: str = ""
+    #: the stage params the method cannot run without, ``{stage: {param: value}}``: what its
+    #: derived ``TASK-NAME`` experiment sets over the task's base config, and what
+    #: d2t2.config.load checks every experiment of the method holds
+    stage_params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         unknown = set(self.stages) - set(STAGE_NAMES)
@@ -80,9 +127,8 @@ class Method:
             return ("value",)
         if self.actor == "steering":  # the critic scores the candidate codes at every step
             return tuple(m for m in STAGE_NAMES if m in self.stages)
-        needs = {"none": (), "rtg": (), "value": ("value",), "guidance": ("guidance",)}
-        needs["latent"] = ("guidance", "latent")
-        return tuple(m for m in STAGE_NAMES if m in needs[self.token] or m == "policy")
+        needs = TOKENS[self.token].modules
+        return tuple(m for m in STAGE_NAMES if m in needs or m == "policy")
 
     @property
     def reproduction(self) -> bool:
@@ -94,7 +140,7 @@ class Method:
         which is a choice among codes rather than a function of the history."""
         if self.token is None or self.actor == "steering":
             return None
-        return TOKEN_COLUMNS[self.token]
+        return TOKENS[self.token].column
 
     @property
     def tokens_agree(self) -> bool:
@@ -153,7 +199,7 @@ METHODS: dict[str, Method] = {
             token="guidance",
             training_column="guidance_code",
             actor="steering",
-            experiment_yaml="stages:\n  guidance:\n    params:\n      head: codebook\n",
+            stage_params={"guidance": {"head": "codebook"}},
         ),
         Method(
             "d2t2-steer",
@@ -163,10 +209,10 @@ METHODS: dict[str, Method] = {
             token="latent",
             training_column="latent_code",
             actor="steering",
-            experiment_yaml=(
-                "stages:\n  guidance:\n    params:\n      head: codebook\n"
-                "  latent:\n    params:\n      input_column: guidance_code\n"
-            ),
+            stage_params={
+                "guidance": {"head": "codebook"},
+                "latent": {"input_column": "guidance_code"},
+            },
         ),
         Method(
             "d2t2-n-h",
@@ -197,4 +243,13 @@ def get_method(name: str) -> Method:
         raise ConfigError(f"method {name!r} is unknown (methods: {', '.join(METHODS)})") from None
 
 
-__all__ = ["METHODS", "STAGE_NAMES", "TOKEN_COLUMNS", "TOKEN_KINDS", "Method", "get_method"]
+__all__ = [
+    "METHODS",
+    "STAGE_NAMES",
+    "TOKENS",
+    "TOKEN_KINDS",
+    "Method",
+    "TokenKind",
+    "get_method",
+    "get_token",
+]

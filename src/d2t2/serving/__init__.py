@@ -1,4 +1,4 @@
-"""Deployment: policy bundles (:mod:`~d2t2.serving.bundle`), actions for batches of histories
+"""Deployment: policy bundles (:mod:`~d2t2.bundle`), actions for batches of histories
 (:mod:`~d2t2.serving.predict`) and the MLflow pyfunc that serves them
 (:mod:`~d2t2.serving.pyfunc_model`, loaded by MLflow from its file)."""
 

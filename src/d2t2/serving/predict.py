@@ -1,4 +1,5 @@
-"""Actions for a batch of histories from a policy bundle: what the registered pyfunc model serves.
+"""The served model's input: a batch of histories, parsed and checked against the bundle's
+spaces; the actions come from the bundle's actor (:func:`d2t2.actors.predict_actions`).
 
 Input: one *history* per episode in progress, from its first step up to now (step t):
 
@@ -15,47 +16,26 @@ key                shape                                       meaning
 
 Output: a_t for every history, ``(B,)`` int64 (discrete) or ``(B, act_dim)`` float32.
 
-Only the last ``context_length`` steps reach the transformers, recomputed from scratch each call
-(Decision Transformer's exact evaluation semantics), and each step's conditioning token is
-computed as at evaluation time: DT(m) uses the dataset's best return minus the rewards received
-before that step, VDT uses V(s), D2T2-n uses g_zeta over the window of states ending at that step,
-D2T2 additionally encodes that guidance with the VAE. Histories must start at the episode's first
-step: timesteps count from it and DT's return-to-go needs every reward so far.
+How each method answers (:mod:`d2t2.actors.histories`): only the last ``context_length``
+steps reach the transformers, recomputed from scratch each call (Decision Transformer's exact
+evaluation semantics), and each step's conditioning token is computed as at evaluation time:
+DT(m) uses the dataset's best return minus the rewards received before that step, VDT uses
+V(s), D2T2-n uses g_zeta over the window of states ending at that step, D2T2 additionally
+encodes that guidance with the VAE; ours replays the history through its steering actor.
+Histories must start at the episode's first step: timesteps count from it and DT's
+return-to-go needs every reward so far.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from d2t2.actors import History, predict_actions
+from d2t2.bundle import Spaces, bundle_spaces
 from d2t2.errors import ModelError
-from d2t2.methods import get_method
-from d2t2.serving.bundle import Bundle
-
-
-@dataclass
-class History:
-    observations: np.ndarray  # (T, obs_dim) float32, T = t + 1
-    actions: np.ndarray  # (T - 1,) int64 or (T - 1, act_dim) float32
-    rewards: np.ndarray  # (T - 1,) float32
-
-
-@dataclass(frozen=True)
-class Spaces:
-    """What the predict input looks like for one bundle (also the MLflow signature's source)."""
-
-    obs_dim: int
-    action_dim: int
-    discrete_actions: bool
-
-
-def bundle_spaces(manifest: Mapping[str, Any]) -> Spaces:
-    modules = manifest["modules"]
-    hp = modules["policy" if "policy" in modules else "value"]["hparams"]
-    return Spaces(int(hp["obs_dim"]), int(hp["action_dim"]), bool(hp["discrete_actions"]))
 
 
 def parse_histories(model_input: Any, spaces: Spaces) -> list[History]:
@@ -110,138 +90,10 @@ def _is_nan(value: Any) -> bool:
         return False
 
 
-def history_store(histories: Sequence[History], spaces: Spaces, rtg_target: Any):
-    """The histories as one flat :class:`~d2t2.data.Trajectories` (one episode each, one step
-    per observation), so windows and tokens come from the same code as in training. The action
-    of each history's last step is not known yet and stays 0 (the causal model never reads it
-    to predict that action). With ``rtg_target`` the ``returns_to_go`` column holds the
-    evaluation-time return-to-go: the target minus the rewards received before each step."""
-    import gymnasium as gym
-
-    from d2t2.data.trajectories import Trajectories
-
-    lengths = np.array([h.observations.shape[0] for h in histories], dtype=np.int64)
-    starts = np.concatenate(([0], np.cumsum(lengths))).astype(np.int64)
-    n = int(starts[-1])
-    observations = np.concatenate([h.observations for h in histories]).astype(np.float32)
-    act_shape = (n,) if spaces.discrete_actions else (n, spaces.action_dim)
-    actions = np.zeros(act_shape, np.int64 if spaces.discrete_actions else np.float32)
-    rewards = np.zeros(n, np.float32)
-    for h, a in zip(histories, starts[:-1], strict=True):
-        t = h.observations.shape[0] - 1
-        actions[a : a + t] = h.actions
-        rewards[a : a + t] = h.rewards
-    labels = {}
-    if rtg_target is not None:
-        before = np.concatenate(
-            [np.concatenate(([0.0], np.cumsum(h.rewards, dtype=np.float64))) for h in histories]
-        )
-        # a scalar target, or one per history
-        targets = np.repeat(
-            np.broadcast_to(np.asarray(rtg_target, np.float64), len(histories)), lengths
-        )
-        labels["returns_to_go"] = (targets - before).astype(np.float32)
-    flags = np.zeros(n, bool)
-    action_space = (
-        gym.spaces.Discrete(spaces.action_dim)
-        if spaces.discrete_actions
-        else gym.spaces.Box(-1.0, 1.0, (spaces.action_dim,), np.float32)
-    )
-    return Trajectories(
-        observations=observations,
-        next_observations=observations,
-        actions=actions,
-        rewards=rewards,
-        terminations=flags,
-        truncations=flags,
-        episode_starts=starts,
-        observation_space=gym.spaces.Box(-np.inf, np.inf, (spaces.obs_dim,), np.float32),
-        action_space=action_space,
-        labels=labels,
-    )
-
-
-def predict_actions(bundle: Bundle, histories: Sequence[History]) -> np.ndarray:
-    """a_t for each history (see the module docstring for the conditioning)."""
-    import torch
-
-    from d2t2.conditioning import window_tensors
-
-    if not histories:
-        raise ModelError("no histories to predict actions for")
-    actor = get_method(bundle.method).actor
-    if actor == "iql":
-        last = torch.from_numpy(np.stack([h.observations[-1] for h in histories]))
-        # s_{t-1} (s_t on an episode's first step), for a value stage that reads it
-        previous = torch.from_numpy(
-            np.stack([h.observations[-min(2, len(h.observations))] for h in histories])
-        )
-        return bundle.modules["value"].act(last, previous).numpy()
-    if actor == "steering":
-        return _steering_actions(bundle, histories)
-    batch = policy_inputs(bundle, histories)
-    with torch.no_grad():
-        return bundle.modules["policy"].predict_action(window_tensors(batch)).numpy()
-
-
-def _steering_actions(bundle: Bundle, histories: Sequence[History]) -> np.ndarray:
-    """Ours (d2t2-steer): each step's token is the code the steering actor *chose* at that step,
-    which depends on the choices before it, so the actor replays each history from its first
-    step (deterministic: the same choices as during the episode) and answers for the last."""
-    import torch
-
-    from d2t2.evaluation.policies import make_actor
-
-    out = []
-    for h in histories:
-        actor = make_actor(bundle, 1)
-        actor.begin(np.ones(1, dtype=bool))
-        with torch.no_grad():
-            for t in range(h.observations.shape[0]):
-                step = torch.tensor([t])
-                action = actor.act(torch.from_numpy(h.observations[t : t + 1]), step)
-                if t < h.actions.shape[0]:
-                    actor.record(torch.as_tensor(h.actions[t : t + 1]), step, h.rewards[t : t + 1])
-        out.append(action.numpy()[0])
-    return np.stack(out)
-
-
-def policy_inputs(
-    bundle: Bundle, histories: Sequence[History], rtg_target: float | None = None
-) -> dict[str, np.ndarray]:
-    """The policy's window batch for the last step of each history, its conditioning column
-    filled with the token of every real position (DT's target: ``rtg_target``, by default the
-    dataset's best return)."""
-    from d2t2.conditioning import Token, step_tokens
-    from d2t2.data.windows import gather_windows, window_rows
-
-    method = get_method(bundle.method)
-    modules = bundle.modules
-    policy = modules["policy"]
-    k = int(policy.hparams.context_length)
-    token = Token(method.token, modules)
-    target = None
-    if method.token == "rtg":
-        # DT(m): the best dataset return (as `d2t2 evaluate` without a target)
-        target = rtg_target if rtg_target is not None else bundle.manifest["dataset"]["return_max"]
-    store = history_store(histories, bundle_spaces(bundle.manifest), target)
-    ends = store.episode_ends
-    batch = gather_windows(store, ends, k, columns=())
-    if method.token != "none":
-        # The token of every real position of the policy's window, each from its own step.
-        rows, mask = window_rows(store, ends, k)
-        column = step_tokens(token, store, rows[mask])
-        tokens = np.zeros((*mask.shape, *column.shape[1:]), np.float32)
-        tokens[mask] = column
-        batch[policy.column] = tokens
-    return batch
-
-
 __all__ = [
     "History",
     "Spaces",
     "bundle_spaces",
-    "history_store",
     "parse_histories",
     "predict_actions",
 ]

@@ -10,11 +10,14 @@ import mlflow.pyfunc
 import pandas as pd
 from mlflow.models import set_model
 
+# d2t2 (torch) is imported when MLflow loads a version, not each time it runs this file
+# (it does so to log one).
+
 
 class D2T2Policy(mlflow.pyfunc.PythonModel):
     def load_context(self, context):
+        from d2t2.bundle import load_bundle
         from d2t2.serving import bundle_spaces
-        from d2t2.serving.bundle import load_bundle
 
         # Safetensors + JSON manifest only: load_bundle refuses anything pickled.
         self.bundle = load_bundle(context.artifacts["bundle"])

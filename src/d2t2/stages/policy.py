@@ -1,6 +1,7 @@
 """Stage 3: the decision-transformer family (paper section 3.2, Algorithm 2).
 
-One model, five conditionings (the token in front of each step's state):
+One model, five conditionings (the token in front of each step's state; each kind's column,
+width and normalisation are its record in :data:`d2t2.methods.TOKENS`):
 
 ============  ==========================================  ===============================
 conditioning  token content (default column)               method
@@ -8,7 +9,7 @@ conditioning  token content (default column)               method
 ``rtg``       return-to-go / return_scale (returns_to_go)  DT (Chen et al., 2021)
 ``value``     V(s_t) / return_scale (value)                VDT (paper section 2.3)
 ``guidance``  normalised G_t, observation space (guidance) D2T2-n
-``latent``    VAE latent of G_t (guidance)                 D2T2 (appendix B)
+``latent``    VAE latent of G_t (latent)                   D2T2 (appendix B)
 ``none``      no token: (state, action) only               BC (transformer)
 ============  ==========================================  ===============================
 
@@ -38,6 +39,7 @@ from torch import nn
 from torchmetrics import MeanMetric, MeanSquaredError
 from torchmetrics.classification import MulticlassAccuracy
 
+from d2t2.methods import TOKENS, get_token
 from d2t2.nn import KVCache
 from d2t2.stages.common import (
     ADVANTAGE_COLUMNS,
@@ -50,14 +52,8 @@ from d2t2.stages.common import (
     masked_mean,
 )
 
-CONDITIONINGS = ("rtg", "value", "guidance", "latent", "none")
-DEFAULT_COLUMNS = {
-    "rtg": "returns_to_go",
-    "value": "value",
-    "guidance": "guidance",
-    "latent": "guidance",
-    "none": None,
-}
+#: the token kinds of d2t2.methods.TOKENS (column, width, normalisation of each)
+CONDITIONINGS = tuple(TOKENS)
 ACTION_LOSSES = ("mse", "gaussian")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -103,24 +99,26 @@ class PolicyStage(TransformerStage):
         super().__init__(obs_dim, grad_clip, obs_mean, obs_std, return_scale)
         if conditioning not in CONDITIONINGS:
             raise ValueError(f"conditioning must be one of {CONDITIONINGS}, got {conditioning!r}")
+        token = get_token(conditioning)
         if action_loss not in ACTION_LOSSES:
             raise ValueError(f"action_loss must be one of {ACTION_LOSSES}, got {action_loss!r}")
         if weighting not in PARAM_CHOICES["weighting"]:
             raise ValueError(
                 f"weighting must be one of {PARAM_CHOICES['weighting']}, got {weighting!r}"
             )
-        if conditioning == "latent" and cond_dim is None:
+        if token.width == "latent" and cond_dim is None:
             raise ValueError("conditioning='latent' needs cond_dim (the VAE's latent_dim)")
         if cond_dim is None:
-            cond_dim = {"rtg": 1, "value": 1, "guidance": obs_dim, "none": 0}[conditioning]
+            cond_dim = token.size(obs_dim)
         self.save_hyperparameters()
         self.conditioning = conditioning
-        self.column = conditioning_column or DEFAULT_COLUMNS[conditioning]
+        self.token = token
+        self.column = conditioning_column or token.column
         self.discrete = discrete_actions
         self.model = self.build_transformer(
             action_dim,
             discrete_actions,
-            cond_dim=0 if conditioning == "none" else cond_dim,
+            cond_dim=0 if token.width == "none" else cond_dim,
             use_actions=True,
         )
         self.action_head = nn.Linear(n_embd, action_dim)  # logits, or the pre-tanh mean
@@ -153,7 +151,7 @@ class PolicyStage(TransformerStage):
             "conditioning_column": method.training_column,
             "return_scale": facts.return_scale,
         }
-        if method.token == "latent":
+        if TOKENS[method.token].width == "latent":
             params["cond_dim"] = int(upstream["latent"].hparams.latent_dim)
         return params
 
@@ -173,11 +171,11 @@ class PolicyStage(TransformerStage):
     def normalize_conditioning(self, cond: torch.Tensor) -> torch.Tensor:
         """Raw conditioning -> the token input (..., cond_dim). Scalars (rtg, value) come
         without a trailing dimension: (B, K) in batches, (B,) at evaluation."""
-        if self.conditioning in ("rtg", "value"):
+        if self.token.normalisation == "return_scale":
             return (cond / self.return_scale).unsqueeze(-1)
-        if self.conditioning == "guidance":
+        if self.token.normalisation == "observation":
             return self.normalize_observations(cond)
-        return cond  # latent: already a standardised code
+        return cond  # a VAE latent: already a standardised code
 
     def _batch_conditioning(self, batch) -> torch.Tensor | None:
         return None if self.column is None else self.normalize_conditioning(batch[self.column])

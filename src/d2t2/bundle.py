@@ -19,13 +19,18 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from d2t2.config.load import validate_stage_params
 from d2t2.config.schema import ActorConfig
 from d2t2.errors import ConfigError, ModelError
 from d2t2.home import NAME_PATTERN, atomic_dir
+from d2t2.methods import METHODS
 
 BUNDLE_FORMAT = "d2t2-policy-bundle"
 BUNDLE_VERSION = 1
@@ -70,6 +75,21 @@ class Bundle:
         return self.manifest["env"]
 
 
+@dataclass(frozen=True)
+class Spaces:
+    """What the predict input looks like for one bundle (also the MLflow signature's source)."""
+
+    obs_dim: int
+    action_dim: int
+    discrete_actions: bool
+
+
+def bundle_spaces(manifest: Mapping[str, Any]) -> Spaces:
+    modules = manifest["modules"]
+    hp = modules["policy" if "policy" in modules else "value"]["hparams"]
+    return Spaces(int(hp["obs_dim"]), int(hp["action_dim"]), bool(hp["discrete_actions"]))
+
+
 def save_bundle(path: str | os.PathLike[str], modules: dict[str, Any], manifest: dict) -> Path:
     """Write ``modules`` (name -> stage module with ``hparams``) and the manifest into ``path``.
 
@@ -77,6 +97,7 @@ def save_bundle(path: str | os.PathLike[str], modules: dict[str, Any], manifest:
     (:func:`d2t2.home.atomic_dir`), so a failure never leaves a half-written bundle where a good
     one was.
     """
+    # safetensors.torch and the stage registry import torch: reading a manifest does not.
     from safetensors.torch import save_file
 
     from d2t2.stages import STAGES
@@ -100,8 +121,6 @@ def save_bundle(path: str | os.PathLike[str], modules: dict[str, Any], manifest:
 def manifest_problem(manifest: dict[str, Any]) -> str | None:
     """What is wrong with a manifest's fields (None: nothing), so a tampered or foreign one is
     one line instead of a traceback wherever it is read."""
-    from d2t2.methods import METHODS
-
     experiment = manifest.get("experiment")
     if experiment is not None and (
         not isinstance(experiment, str) or not NAME_PATTERN.match(experiment)
@@ -192,10 +211,10 @@ def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 def load_bundle(path: str | os.PathLike[str], map_location: str = "cpu") -> Bundle:
     """Rebuild every module of a bundle from the stage registry and its safetensors."""
+    # safetensors.torch and the stage registry import torch: reading a manifest does not.
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    from d2t2.config.load import validate_stage_params
     from d2t2.stages import STAGES
 
     folder = Path(path)
@@ -236,8 +255,6 @@ def load_bundle(path: str | os.PathLike[str], map_location: str = "cpu") -> Bund
 
 def _jsonable(value: Any) -> Any:
     """Plain JSON types: numpy scalars/arrays and tuples become numbers and lists."""
-    import numpy as np
-
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

@@ -1,7 +1,7 @@
 """How the evaluation engine feeds the transformers their context (docs/evaluation.md, "Modes").
 
 * ``"window"`` - every step, each sub-env's last K steps are recomputed as one left-padded
-  window batch (:class:`d2t2.evaluation.policies.StepHistory`): exactly the windows of training
+  window batch (:class:`d2t2.actors.StepHistory`): exactly the windows of training
   and of the pipeline's guidance labels (official DT evaluation, batched over sub-envs);
 * ``"cache"`` - one step at a time on a rolling KV cache: O(window) per step, identical to
   ``"window"`` for 1-layer models and before the window fills, different afterwards for deeper

@@ -1,0 +1,160 @@
+"""Ours: the steering actor of ``d2t2-steer`` / ``d2t2-steer-n`` (docs/methods.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from d2t2.actors.base import Actor, StepHistory
+from d2t2.actors.modes import EvaluationMode, resolve_mode
+from d2t2.conditioning import previous_of_last
+from d2t2.config.schema import ActorConfig
+from d2t2.errors import ModelError
+
+
+class SteeringActor(Actor):
+    """Ours (``d2t2-steer`` / ``d2t2-steer-n``, docs/methods.md): steer by the critic.
+
+    Every step, on one :class:`StepHistory` (window batches):
+
+    1. g_zeta (``head="codebook"``) gives p(code | s_{t-k..t}) over the codebook of steering
+       targets; the candidates are the codes with probability >= ``min_prob`` (and always the
+       most probable one): targets the data pursued from such histories, nothing outside it;
+    2. the policy is run once per candidate, with that code (or its VAE encoding) as step t's
+       token, the earlier steps keeping the tokens actually chosen;
+    3. each candidate is scored by Q(s_t, a[, t]) of the value stage - the expected return of
+       the action that pursues it, never V(target), which rewards a lucky target. With discrete
+       actions, a is the best-Q action among those the guided policy gives probability >=
+       ``action_min_prob`` under that code (its greedy action always; 0: every action, 1: the
+       greedy one only): the policy proposes, the critic picks; with continuous ones, the
+       policy's action;
+    4. the best-scoring code (ties to the more probable one) becomes step t's token, its action
+       the action. ``select="argmax"`` skips 2-3 and takes the most probable code.
+
+    The critic overrides the policy's own pick - the most probable code and the greedy action
+    under it - only when its choice's Q is higher by more than ``q_margin`` (in the return's
+    units): where the critic ties actions up to its noise (deterministic FrozenLake, where every
+    safe action is worth the goal while time is left), its argmax is a coin flip and the policy
+    knows the way.
+
+    ``settings`` (:class:`d2t2.config.ActorConfig`, the experiment's ``actor:`` section as the
+    bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select`` and ``q_margin``.
+    """
+
+    def __init__(
+        self,
+        policy,
+        guidance,
+        value,
+        num_envs: int,
+        latent=None,
+        settings: ActorConfig | None = None,
+    ) -> None:
+        if not getattr(guidance, "codebook_head", False):
+            raise ModelError("the steering actor needs a guidance stage with head='codebook'")
+        self.policy, self.guidance_model, self.value = policy, guidance, value
+        hp = policy.hparams
+        self.discrete = bool(hp.discrete_actions)
+        self.context_length = int(hp.context_length)
+        self.history = StepHistory(
+            num_envs,
+            # >= 2: a value stage with previous_observation reads s_{t-1} from the history
+            max(self.context_length, int(guidance.hparams.context_length), 2),
+            hp.obs_dim,
+            hp.discrete_actions,
+            hp.action_dim,
+            column=policy.column,
+        )
+        self.codes = guidance.codes()  # (C, obs_dim) raw
+        # the policy's token for each code: the code itself, or its VAE encoding (eq. 7)
+        self.tokens = self.codes if latent is None else latent.encode(self.codes)
+        self.valid = guidance.code_valid.clone()
+        settings = settings or ActorConfig()
+        self.min_prob = float(settings.min_prob)
+        self.action_min_prob = float(settings.action_min_prob)
+        self.select = settings.select
+        self.q_margin = float(settings.q_margin)
+        #: the chosen code's index per row at the last step (diagnostics)
+        self.chosen: torch.Tensor | None = None
+
+    @classmethod
+    def from_bundle(
+        cls, bundle, num_envs: int, *, settings: ActorConfig | None = None, **_
+    ) -> SteeringActor:
+        """``settings`` default to the bundle's own (:attr:`d2t2.bundle.Bundle.actor`)."""
+        m = bundle.modules
+        settings = settings or bundle.actor
+        return cls(m["policy"], m["guidance"], m["value"], num_envs, m.get("latent"), settings)
+
+    @classmethod
+    def mode_of(cls, bundle, mode: EvaluationMode = "auto") -> str:
+        resolve_mode(mode)  # still reject a bad name
+        return "window"  # the candidates are scored on window batches
+
+    # history_actions: the base class's replay. Each step's token is the code the actor *chose*
+    # at that step, which depends on the choices before it, so nothing shorter reproduces it.
+
+    def begin(self, rows: np.ndarray) -> None:
+        self.history.begin(torch.from_numpy(np.asarray(rows, dtype=bool)))
+
+    def act(self, observations: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        self.history.push(observations, timesteps)
+        g = self.guidance_model
+        probs = g.code_probs(self.history.window(int(g.hparams.context_length)))  # (B, C)
+        best_prob = probs.argmax(-1)
+        # step t's token slot exists from here on; the candidates overwrite it below
+        self.history.set(self.history.column, self.tokens[best_prob])
+        if self.select == "argmax":
+            choice = best_prob
+            action = self.policy.predict_action(self.history.window(self.context_length))
+        else:
+            choice, action = self._by_q(probs, best_prob, observations, timesteps)
+        self.history.set(self.history.column, self.tokens[choice])
+        self.chosen = choice
+        self.guidance = self.codes[choice]
+        return action
+
+    def _by_q(self, probs, best_prob, observations, timesteps):
+        B, C = probs.shape
+        previous = previous_of_last(self.history.window(2))
+        candidate = (probs >= self.min_prob) & self.valid
+        candidate[torch.arange(B), best_prob] = True
+        rows, codes = candidate.nonzero(as_tuple=True)  # every (row, candidate) pair
+        window = {name: x[rows] for name, x in self.history.window(self.context_length).items()}
+        column = window[self.history.column].clone()
+        column[:, -1] = self.tokens[codes]
+        window[self.history.column] = column
+        states = (observations[rows], timesteps[rows], previous[rows])
+        # the policy's own pick (the most probable code, its greedy action) is ahead by q_margin
+        bonus = self.q_margin * (codes == best_prob[rows]).float()
+        if self.discrete:
+            actions, q = self._plausible_actions(window, *states, bonus)
+        else:
+            actions = self.policy.predict_action(window)  # (M, A)
+            q = self.value.q_value(states[0], actions, *states[1:]) + bonus  # (M,)
+        # ties (several codes that make the same action) go to the more probable code
+        table = torch.full((B, C), float("-inf"))
+        table[rows, codes] = q + 1e-6 * probs[rows, codes]
+        choice = table.argmax(-1)
+        acts = torch.zeros((B, C, *actions.shape[1:]), dtype=actions.dtype)
+        acts[rows, codes] = actions
+        return choice, acts[torch.arange(B), choice]
+
+    def _plausible_actions(self, window, observations, timesteps, previous, bonus):
+        """Per candidate, the best-Q action among those the guided policy gives probability
+        >= ``action_min_prob`` (its greedy action always, ahead by ``bonus``). Returns actions
+        (M,), their scores (M,)."""
+        probs = self.policy.action_probs(window)  # (M, n)
+        plausible = probs >= self.action_min_prob
+        greedy = probs.argmax(-1)
+        plausible[torch.arange(len(probs)), greedy] = True
+        q = self.value.q_values(observations, timesteps, previous)  # (M, n), one critic forward
+        q[torch.arange(len(q)), greedy] += bonus
+        best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
+        return best_a, best_q
+
+    def record(self, actions: torch.Tensor, timesteps: torch.Tensor, rewards: np.ndarray) -> None:
+        self.history.set("actions", actions)
+
+
+__all__ = ["SteeringActor"]
