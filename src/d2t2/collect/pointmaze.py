@@ -18,11 +18,8 @@ Needs the optional ``tasks`` extra (gymnasium-robotics, MuJoCo).
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
-import io
 import math
-import warnings
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
@@ -38,6 +35,7 @@ from d2t2.collect.common import (
     mean_return,
     rollout,
 )
+from d2t2.envs.make import make_env
 from d2t2.errors import ConfigError
 
 MAZES = {"umaze": "UMaze", "medium": "Medium", "large": "Large"}
@@ -72,27 +70,6 @@ def check_available() -> None:
         raise ConfigError(
             "recipe 'pointmaze' needs gymnasium-robotics and MuJoCo: pip install 'd2t2[tasks]'"
         )
-
-
-def register_robotics() -> None:
-    """Register gymnasium-robotics' environments, quietly: its import prints a notice about
-    Adroit reward versions to stderr, which would interleave with the progress bar."""
-    import gymnasium as gym
-
-    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
-        warnings.simplefilter("ignore")
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
-
-
-def make_env(env_id: str):
-    import gymnasium as gym
-
-    register_robotics()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return gym.make(env_id)
 
 
 class WaypointController:

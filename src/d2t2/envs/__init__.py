@@ -9,9 +9,15 @@ stays cheap and never imports torch.
 | ``d2t2/StochasticFrozenLake-v0`` | :mod:`d2t2.envs.frozenlake` | 100 steps (TimeLimit) |
 | ``d2t2/Tailgate-v0`` | :mod:`d2t2.envs.tailgate` | 40 steps of 0.25 s |
 | ``d2t2/Gambling-v0`` | :mod:`d2t2.envs.gambling` | ``steps`` decisions (3 by default) |
+
+Envs are made by id through :mod:`d2t2.envs.make` (which also registers gymnasium-robotics'
+mazes); what d2t2 knows about each task (outcomes, reported rate, optimum, plots) is its record
+in :mod:`d2t2.envs.tasks`.
 """
 
 from __future__ import annotations
+
+import gymnasium as gym
 
 FROZENLAKE_ID = "d2t2/StochasticFrozenLake-v0"
 TAILGATE_ID = "d2t2/Tailgate-v0"
@@ -28,8 +34,6 @@ _ENVS: dict[str, tuple[str, int | None]] = {
 
 def register_envs() -> None:
     """Register every d2t2 environment with gymnasium (idempotent: known ids are skipped)."""
-    import gymnasium as gym
-
     for env_id, (entry_point, max_steps) in _ENVS.items():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=entry_point, max_episode_steps=max_steps)

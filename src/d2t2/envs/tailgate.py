@@ -167,6 +167,7 @@ def render_episode(history: np.ndarray, stop_x: float | None = None) -> np.ndarr
     Uses matplotlib's Agg canvas directly (no pyplot), so it works headless and leaves no global
     figure state behind.
     """
+    # matplotlib only when rendering: making the env does not import it.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -1,5 +1,5 @@
 """Evaluation engine: batched rollouts of a policy bundle over a gymnasium vector env (exact
-window recompute, or a faster KV cache: :mod:`d2t2.evaluation.modes`).
+window recompute, or a faster KV cache: :mod:`d2t2.actors.modes`).
 
     from d2t2.evaluation import evaluate_bundle, write_results
 

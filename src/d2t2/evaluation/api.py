@@ -9,7 +9,7 @@ The conditioning of return-conditioned policies (method ``dt``) is chosen here:
   such: ``mode = "dt(t)"``, the grid's scores in :attr:`EvaluationResult.grid`);
 * else DT(m): the dataset's top episode return (manifest ``dataset.return_max``).
 
-``mode`` (:mod:`d2t2.evaluation.modes`) chooses how the transformers see
+``mode`` (:mod:`d2t2.actors.modes`) chooses how the transformers see
 their context: ``"window"`` recomputes the last K steps every step (what training and the
 guidance labels saw), ``"cache"`` steps a rolling KV cache (faster; identical only for 1-layer
 models); ``"auto"`` takes ``"window"`` whenever the two differ (policy or guidance model with
@@ -27,9 +27,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from d2t2.actors.modes import EvaluationMode
+from d2t2.envs.make import make_env_fn
+from d2t2.envs.tasks import task_of
 from d2t2.errors import ConfigError, ModelError
-from d2t2.evaluation.modes import EvaluationMode
+from d2t2.evaluation.metrics import compute_metrics, episode_records
 from d2t2.home import atomic_path, atomic_write_json, config_hash
+
+# The actors and the rollout engine (torch) are imported where an evaluation runs: the metrics
+# and this module's types load without torch (the worker's and the sweep report's tables).
 
 #: Bumped when the engine's semantics change, so old and new results never share a hash.
 #: 2: window recompute ("mode") is the default for transformers with n_layer > 1.
@@ -46,7 +52,7 @@ class EvaluationResult:
     grid: list[dict[str, float]] = field(default_factory=list)
     #: per-episode flat observations (T+1, obs_dim) and D2T2 guidance (T, obs_dim), for plots
     traces: list[dict[str, Any]] = field(default_factory=list, repr=False)
-    #: task facts the plots need (FrozenLake map rows, obs layout)
+    #: task facts the plots need (the task record's ``facts`` of the env, obs layout, method)
     task: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def to_json(self) -> dict[str, Any]:
@@ -59,7 +65,7 @@ class EvaluationResult:
 
 
 def _load(bundle_or_path):
-    from d2t2.serving.bundle import Bundle, load_bundle
+    from d2t2.bundle import Bundle, load_bundle
 
     if isinstance(bundle_or_path, Bundle):
         return bundle_or_path
@@ -116,34 +122,56 @@ def evaluate_bundle(
     sub-environments of its env (or ``env_id``), seeded from ``seed``; see docs/evaluation.md.
     ``actor`` overrides the steering actor's settings the bundle recorded (ours only: ``{name:
     value}`` of :class:`d2t2.config.ActorConfig`); nothing is retrained."""
-    from d2t2.evaluation.metrics import compute_metrics, episode_records, frozenlake_optimum
-    from d2t2.evaluation.policies import (
-        action_spec_of,
-        bundle_method,
-        bundle_mode,
-        make_actor,
-        obs_dim_of,
-    )
-    from d2t2.evaluation.rollout import (
-        ActionAdapter,
-        ObservationAdapter,
-        make_env_fn,
-        make_vector_env,
-        run_episodes,
-    )
-
     if int(episodes) < 1 or int(num_envs) < 1:
         raise ConfigError(f"episodes and num_envs must be >= 1, got {episodes} and {num_envs}")
-    episodes, seed = int(episodes), int(seed)
+    episodes = int(episodes)
     num_envs = min(int(num_envs), episodes)
     bundle = _load(bundle_or_path)
     resolved_id, kwargs, max_steps = _env_settings(bundle, env_id, env_kwargs)
     conditioning = _conditioning(bundle, rtg_target, rtg_grid)
+    config, settings = _engine_config(
+        bundle,
+        episodes,
+        num_envs,
+        int(seed),
+        (resolved_id, kwargs, max_steps),
+        conditioning,
+        mode,
+        actor,
+    )
+    make = make_env_fn(resolved_id, kwargs, max_steps)
+    env = _probe(make, bundle, resolved_id)
+    targets = config["conditioning"].get("targets", [None])
+    with _progress(progress, episodes * len(targets)) as advance:
+        runs = _roll_out(bundle, make, targets, config, env, mode, settings, advance)
+    dataset = bundle.manifest.get("dataset") or {}
+    scored = [
+        (
+            target,
+            records,
+            compute_metrics(
+                resolved_id,
+                records,
+                ref_min=dataset.get("ref_min_score"),
+                ref_max=dataset.get("ref_max_score"),
+                optimal_success=env.optimum,
+            ),
+        )
+        for target, records in runs
+    ]
+    return _result(bundle, config, scored, env.facts)
+
+
+def _engine_config(bundle, episodes, num_envs, seed, env, conditioning, mode, actor):
+    """The evaluation's config (what its hash covers) and the steering actor's settings (None
+    for the other methods)."""
+    from d2t2.actors import bundle_method, bundle_mode
+
     resolved_mode = bundle_mode(bundle, mode)
     steering = bundle_method(bundle).actor == "steering"
     if actor and not steering:
         raise ConfigError(f"actor settings steer ours only; {bundle.method} has no steering actor")
-    settings = bundle.actor.with_overrides(actor or {}) if steering else None
+    resolved_id, kwargs, max_steps = env
     config = {
         "engine": ENGINE_VERSION,
         "episodes": episodes,
@@ -155,68 +183,81 @@ def evaluate_bundle(
         "conditioning": conditioning,
         "mode": resolved_mode,
     }
+    settings = bundle.actor.with_overrides(actor or {}) if steering else None
     if settings is not None:
         config["actor"] = dataclasses.asdict(settings)
+    return config, settings
 
-    make = make_env_fn(resolved_id, kwargs, max_steps)
+
+@dataclass
+class _ProbedEnv:
+    """What one made env tells the evaluation before any rollout."""
+
+    obs_adapter: Any
+    act_adapter: Any
+    #: the task record's exact optimal success probability, None where it has none
+    optimum: float | None
+    #: the task record's facts for the plots
+    facts: dict[str, Any]
+
+
+def _probe(make, bundle, env_id: str) -> _ProbedEnv:
+    from d2t2.actors import action_spec_of, obs_dim_of
+    from d2t2.evaluation.rollout import ActionAdapter, ObservationAdapter
+
     probe = make()
-    optimum = frozenlake_optimum(probe)
-    obs_adapter = ObservationAdapter(
-        probe.observation_space, bundle.manifest.get("obs_layout"), obs_dim_of(bundle)
-    )
-    act_adapter = ActionAdapter(probe.action_space, *action_spec_of(bundle))
-    probe.close()
-
-    targets = conditioning.get("targets", [None])
-    runs = []
-    with _progress(progress, episodes * len(targets)) as advance:
-        envs = make_vector_env(make, num_envs)
-        try:
-            for target in targets:
-                acting = make_actor(bundle, num_envs, target, mode, settings)
-                records = run_episodes(
-                    envs,
-                    acting,
-                    obs_adapter,
-                    act_adapter,
-                    episodes=episodes,
-                    seed=seed,
-                    on_episode=lambda _rec: advance(),
-                )
-                runs.append((target, records))
-        finally:
-            envs.close()
-
-    dataset = bundle.manifest.get("dataset") or {}
-    scored = [
-        (
-            target,
-            records,
-            compute_metrics(
-                resolved_id,
-                records,
-                ref_min=dataset.get("ref_min_score"),
-                ref_max=dataset.get("ref_max_score"),
-                optimal_success=optimum[0] if optimum else None,
+    try:
+        record = task_of(env_id)
+        return _ProbedEnv(
+            ObservationAdapter(
+                probe.observation_space, bundle.manifest.get("obs_layout"), obs_dim_of(bundle)
             ),
+            ActionAdapter(probe.action_space, *action_spec_of(bundle)),
+            record.optimum(probe) if record is not None else None,
+            dict(record.facts(probe)) if record is not None else {},
         )
-        for target, records in runs
-    ]
-    # DT(t): the best mean return over the grid (the first on ties).
+    finally:
+        probe.close()
+
+
+def _roll_out(bundle, make, targets, config, env: _ProbedEnv, mode, settings, advance):
+    """``[(target, episode records)]``: every target on the same episode seeds."""
+    from d2t2.actors import make_actor
+    from d2t2.evaluation.rollout import make_vector_env, run_episodes
+
+    runs = []
+    envs = make_vector_env(make, config["num_envs"])
+    try:
+        for target in targets:
+            records = run_episodes(
+                envs,
+                make_actor(bundle, config["num_envs"], target, mode, settings),
+                env.obs_adapter,
+                env.act_adapter,
+                episodes=config["episodes"],
+                seed=config["seed"],
+                on_episode=lambda _rec: advance(),
+            )
+            runs.append((target, records))
+    finally:
+        envs.close()
+    return runs
+
+
+def _result(bundle, config, scored, facts) -> EvaluationResult:
+    """The result of the best-scoring target (DT(t): best mean return, the first on ties)."""
     best = max(range(len(scored)), key=lambda i: (scored[i][2]["return_mean"], -i))
     target, records, metrics = scored[best]
     grid = []
-    if conditioning.get("mode") == "dt(t)":
+    if config["conditioning"].get("mode") == "dt(t)":
         grid = [
             {"target": t, "return_mean": m["return_mean"], "return_se": m["return_se"]}
             for t, _, m in scored
         ]
     if target is not None:
         metrics["rtg_target"] = float(target)
-    task = {"obs_layout": bundle.manifest.get("obs_layout"), "method": bundle.method}
-    if optimum:
-        task["frozenlake_map"] = optimum[1]
-    rows = episode_records(resolved_id, records)
+    task = {"obs_layout": bundle.manifest.get("obs_layout"), "method": bundle.method, **facts}
+    rows = episode_records(config["env_id"], records)
     traces = [
         {"observations": r.observations, "guidance": r.guidance, "outcome": e["outcome"]}
         for r, e in zip(records, rows, strict=True)

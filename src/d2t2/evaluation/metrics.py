@@ -8,14 +8,14 @@ metric                     definition
 ``length_mean``            mean episode length (steps)
 ``normalized_score_mean``  D4RL's ``100 * (R - ref_min) / (ref_max - ref_min)``, per episode, with
  (+ ``_se``)               the dataset's reference scores; only when both exist and differ
-``success_rate``           share of ``success`` outcomes (FrozenLake, Gambling, mazes)
-``crash_rate``             share of ``crash`` outcomes (Tailgate)
-``pct_optimal``            FrozenLake: ``100 * success_rate / P*``, with P* the exact optimal
- (+ ``optimal_success``)   success probability within the time limit (value iteration on the
-                           env's map and p, :func:`d2t2.envs.frozenlake.optimal_success_probability`)
+``success_rate``           share of ``success`` outcomes, for tasks whose record reports it
+``crash_rate``             share of ``crash`` outcomes, likewise
+``pct_optimal``            ``100 * success_rate / P*``, where the task's record knows P*, the exact
+ (+ ``optimal_success``)   optimal success probability within the time limit (``Task.optimum``)
 =========================  =====================================================================
 
-Outcomes follow :mod:`d2t2.envs.outcomes` (rewards and termination only).
+Outcomes and the rate each task reports follow its record (:mod:`d2t2.envs.tasks`, rewards and
+termination only).
 """
 
 from __future__ import annotations
@@ -120,25 +120,12 @@ def compute_metrics(
     return metrics
 
 
-def frozenlake_optimum(env) -> tuple[float, list[str]] | None:
-    """(P*, map rows) of a d2t2 StochasticFrozenLake env (``env`` as made by gym.make), or None
-    for any other env. The horizon is the env's time limit."""
-    from d2t2.envs.frozenlake import StochasticFrozenLakeEnv, optimal_success_probability
-
-    inner = env.unwrapped
-    if not isinstance(inner, StochasticFrozenLakeEnv):
-        return None
-    horizon = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 100
-    return optimal_success_probability(inner.desc_rows, inner.p, horizon), list(inner.desc_rows)
-
-
 __all__ = [
     "HEADLINE_METRICS",
     "METRICS",
     "compute_metrics",
     "is_metric",
     "episode_records",
-    "frozenlake_optimum",
     "mean_se",
     "normalized_scores",
 ]

@@ -11,7 +11,7 @@ Autoreset. The vector env runs with ``AutoresetMode.DISABLED``: the engine reset
 sub-envs that finished, with the seeds of their next episodes (``reset(seed=[...],
 options={"reset_mask": done})``), so no transition of an old episode ever leaks into a new one,
 and the actor's context rows of those sub-envs (its window history or KV cache, see
-:mod:`d2t2.evaluation.modes`) are reset at the same moment.
+:mod:`d2t2.actors.modes`) are reset at the same moment.
 
 Observations are flattened exactly as the data layer did for training
 (:func:`d2t2.data.trajectories.flatten_observations`: Dict keys concatenated, Discrete
@@ -22,8 +22,6 @@ another order. Continuous actions (tanh, in [-1, 1]) are rescaled to the env's B
 from __future__ import annotations
 
 import contextlib
-import io
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +31,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
+from d2t2.data.trajectories import flatten_observation_space, flatten_observations
 from d2t2.errors import ConfigError, ModelError
 
 
@@ -45,46 +44,6 @@ def episode_seed(seed: int, index: int) -> int:
 # --- environments --------------------------------------------------------------------------
 
 
-def _ensure_registered(env_id: str) -> None:
-    from d2t2.envs import register_envs
-
-    register_envs()
-    if env_id in gym.registry:
-        return
-    # gymnasium-robotics registers its ids (PointMaze, AntMaze, ...) only once imported.
-    with contextlib.suppress(ImportError), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        with contextlib.redirect_stderr(io.StringIO()):
-            import gymnasium_robotics
-
-            gym.register_envs(gymnasium_robotics)
-    if env_id not in gym.registry:
-        raise ConfigError(
-            f"unknown environment id {env_id!r}: it is not registered with gymnasium (d2t2's "
-            "own: d2t2/StochasticFrozenLake-v0, d2t2/Tailgate-v0, d2t2/Gambling-v0; PointMaze "
-            "needs gymnasium-robotics)"
-        )
-
-
-def make_env_fn(
-    env_id: str, kwargs: dict[str, Any], max_episode_steps: int | None
-) -> Callable[[], gym.Env]:
-    """A factory for one sub-environment; raises :class:`ConfigError` now, not in a worker."""
-    _ensure_registered(env_id)
-    extra = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
-
-    def make() -> gym.Env:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return gym.make(env_id, **kwargs, **extra)
-
-    try:
-        make().close()
-    except (TypeError, ValueError, gym.error.Error) as err:
-        raise ConfigError(f"cannot make environment {env_id!r} with {kwargs}: {err}") from None
-    return make
-
-
 def make_vector_env(make: Callable[[], gym.Env], num_envs: int) -> SyncVectorEnv:
     return SyncVectorEnv([make] * num_envs, autoreset_mode=AutoresetMode.DISABLED)
 
@@ -93,8 +52,6 @@ class ObservationAdapter:
     """Batched env observations -> float32 (B, obs_dim) in the bundle's column layout."""
 
     def __init__(self, space: gym.Space, layout: dict[str, Any] | None, obs_dim: int) -> None:
-        from d2t2.data.trajectories import flatten_observation_space
-
         self.space = space
         env_layout, dim = flatten_observation_space(space)
         self.simple_box = isinstance(space, gym.spaces.Box)
@@ -118,8 +75,6 @@ class ObservationAdapter:
             self.columns = columns
 
     def __call__(self, obs: Any) -> np.ndarray:
-        from d2t2.data.trajectories import flatten_observations
-
         if self.simple_box:
             flat = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
         else:
@@ -275,7 +230,6 @@ __all__ = [
     "EpisodeRecord",
     "ObservationAdapter",
     "episode_seed",
-    "make_env_fn",
     "make_vector_env",
     "run_episodes",
 ]

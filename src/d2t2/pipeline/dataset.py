@@ -8,8 +8,12 @@ from typing import Any
 
 import numpy as np
 
+from d2t2.collect import make_dataset
 from d2t2.config.schema import DataConfig, EnvConfig, ExperimentConfig
+from d2t2.data.datamodule import TrajectoryDataModule
+from d2t2.data.sources import check_env_spaces, dataset_complete, load_trajectories, minari_root
 from d2t2.data.trajectories import Trajectories
+from d2t2.envs.make import make_env_fn
 from d2t2.errors import ConfigError
 from d2t2.home import arrays_digest, config_hash, file_lock
 from d2t2.stages.common import DataFacts
@@ -28,9 +32,6 @@ def ensure_dataset(data: DataConfig) -> str:
     time: concurrent sweep trials wait for the first)."""
     if data.source:
         return str(data.source)
-    from d2t2.collect import make_dataset
-    from d2t2.data.sources import dataset_complete, minari_root
-
     dataset_id = recipe_dataset_id(data)
     with file_lock(minari_root() / dataset_id):
         # Minari writes metadata.json before the first episode: only a whole dataset counts.
@@ -53,9 +54,6 @@ def check_env_matches_data(env: EnvConfig, store: Trajectories) -> int | None:
     ``data.recipe_params.maze=medium`` without ``env.id``), env kwargs the env refuses, or
     observation / action spaces that do not fit the data's. Returns the env's time limit (None
     when it has none)."""
-    from d2t2.data.sources import check_env_spaces
-    from d2t2.evaluation.rollout import make_env_fn
-
     if store.env_id and env.id and env.id != store.env_id:
         raise ConfigError(
             f"env.id {env.id!r} is not the dataset's env {store.env_id!r} ({store.source}); "
@@ -92,8 +90,6 @@ def labels_digest(store: Trajectories) -> str:
 
 
 def make_datamodule(store: Trajectories, cfg: ExperimentConfig):
-    from d2t2.data.datamodule import TrajectoryDataModule
-
     data = cfg.data
     return TrajectoryDataModule.from_trajectories(
         store,
@@ -139,8 +135,6 @@ class PreparedData:
 
 def prepare_data(cfg: ExperimentConfig) -> PreparedData:
     """Make (once) and load the dataset, check it against the env, and build the DataModule."""
-    from d2t2.data.sources import load_trajectories
-
     dataset_id = ensure_dataset(cfg.data)
     store = load_trajectories(dataset_id)
     time_limit = check_env_matches_data(cfg.env, store)
