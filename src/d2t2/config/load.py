@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
+import inspect
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -89,7 +91,7 @@ def task_bases() -> list[str]:
 def derived_experiment(name: str) -> str | None:
     """The YAML of experiment ``name`` when it is ``TASK-METHOD`` with no file of its own: the
     task's base with ``method: METHOD`` and what the method's record needs
-    (:attr:`d2t2.methods.Method.experiment_yaml`); None otherwise."""
+    (:attr:`d2t2.methods.Method.stage_params`); None otherwise."""
     files = set(_files("experiment"))
     if name in files:
         return None
@@ -97,7 +99,9 @@ def derived_experiment(name: str) -> str | None:
     if split is None:
         return None
     task, method = split
-    return f"extends: {task}\nmethod: {method.name}\n{method.experiment_yaml}"
+    needs = {"stages": {name: {"params": dict(p)} for name, p in method.stage_params.items()}}
+    body = OmegaConf.to_yaml(OmegaConf.create(needs)) if method.stage_params else ""
+    return f"extends: {task}\nmethod: {method.name}\n{body}"
 
 
 def list_configs(kind: str | None = None) -> dict[str, list[str]]:
@@ -122,8 +126,6 @@ def config_path(kind: str, name: str) -> Path:
     safe_name(name, f"{kind} config name")
     path = config_root() / kind / f"{name}.yaml"
     if not path.is_file():
-        import difflib
-
         names = list_configs(kind)[kind]
         close = difflib.get_close_matches(name, names, n=3)
         hint = f"did you mean {', '.join(close)}? " if close else ""
@@ -278,11 +280,16 @@ def _named_node(kind: str, name: str) -> DictConfig:
     return _merge(OmegaConf.structured(SCHEMAS[kind]), read_yaml(path), str(path))
 
 
+#: Dotted ``key: value`` pairs computed from the composed experiment (before the overrides), e.g.
+#: ``--smoke``'s budgets for each configured stage (d2t2.pipeline.run.smoke_overrides).
+Profile = Callable[[Any], Mapping[str, Any]]
+
+
 def _experiment_raw(name: str, seen: tuple[str, ...] = ()) -> tuple[DictConfig, str]:
     """The experiment's own YAML merged over its ``extends`` chain (no schema yet)."""
     if name in seen:
         raise ConfigError(f"experiment {name!r} extends itself through {' -> '.join(seen)}")
-    derived = derived_experiment(safe_name(name, "experiment config name"))
+    derived = derived_experiment(name)  # no file is read for it; config_path checks the name
     if derived is not None:
         raw = OmegaConf.create(derived)
         path: Path | str = f"experiment {name} (derived: {raw.extends} with method={raw.method})"
@@ -298,7 +305,9 @@ def _experiment_raw(name: str, seen: tuple[str, ...] = ()) -> tuple[DictConfig, 
     return OmegaConf.merge(base, raw), str(path)
 
 
-def _experiment_node(name: str, overrides: Mapping[str, Any]) -> tuple[DictConfig, str]:
+def _experiment_node(
+    name: str, overrides: Mapping[str, Any], profile: Profile | None = None
+) -> tuple[DictConfig, str]:
     raw, where = _experiment_raw(name)
     raw = copy.deepcopy(raw)
     for kind in ("env", "data"):
@@ -323,6 +332,8 @@ def _experiment_node(name: str, overrides: Mapping[str, Any]) -> tuple[DictConfi
     overrides = dict(overrides)
     size = overrides.pop("size", None)
     cfg = _apply_size(cfg, str(cfg.size if size is None else size), where)
+    if profile is not None:
+        cfg = _apply_overrides(cfg, profile(cfg), where)
     if overrides:
         cfg = _apply_overrides(cfg, overrides, where)
     try:
@@ -377,10 +388,13 @@ def load_named(kind: str, name: str) -> Any:
     return obj
 
 
-def load_experiment(name: str, overrides: Mapping[str, Any] | None = None) -> ExperimentConfig:
+def load_experiment(
+    name: str, overrides: Mapping[str, Any] | None = None, profile: Profile | None = None
+) -> ExperimentConfig:
     """Compose an experiment (its ``extends`` chain, the env / data / stage configs it names,
-    then ``overrides``), validate every value, and return the typed config."""
-    node, where = _experiment_node(name, dict(overrides or {}))
+    its size, the pairs ``profile(composed config)`` returns, then ``overrides``), validate
+    every value, and return the typed config."""
+    node, where = _experiment_node(name, dict(overrides or {}), profile)
     cfg: ExperimentConfig = _to_object(node, where)
     if cfg.method not in METHODS:
         raise ConfigError(
@@ -400,12 +414,11 @@ def load_experiment(name: str, overrides: Mapping[str, Any] | None = None) -> Ex
 
 
 def _check_method_needs(cfg: ExperimentConfig, where: str) -> None:
-    """The stage params a method cannot run without (its ``experiment_yaml``) hold, also when
+    """The stage params a method cannot run without (its ``stage_params``) hold, also when
     ``method=`` is set on another experiment."""
     method = METHODS[cfg.method]
-    needs = OmegaConf.to_container(OmegaConf.create(method.experiment_yaml or "{}"))
-    for stage_name, node in (needs.get("stages") or {}).items():
-        for key, value in (node.get("params") or {}).items():
+    for stage_name, needs in method.stage_params.items():
+        for key, value in needs.items():
             got = cfg.stages[stage_name].params.get(key)
             if got != value:
                 raise ConfigError(
@@ -431,9 +444,7 @@ def validate_stage_params(
     """Check stage params against the registered stage class: names (its constructor), types
     (its defaults), ranges (:meth:`~d2t2.stages.common.StageModule.param_problems`). Params the
     data and the method decide are refused unless ``derived_allowed`` (a bundle's manifest)."""
-    import inspect
-
-    from d2t2.stages import STAGES
+    from d2t2.stages import STAGES  # torch and lightning: config validation and --help stay light
 
     if kind not in STAGES:
         raise ConfigError(f"{where}: stage kind {kind!r} is unknown (kinds: {', '.join(STAGES)})")

@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from d2t2.errors import ConfigError
 from d2t2.home import NAME_PATTERN
 
 MISSING = "???"
@@ -163,7 +164,7 @@ ACTOR_SELECTS = ("q", "argmax")
 
 @dataclass
 class ActorConfig:
-    """How ours' steering actor acts (:class:`d2t2.evaluation.policies.SteeringActor`,
+    """How ours' steering actor acts (:class:`d2t2.actors.SteeringActor`,
     docs/methods.md): evaluation settings, not training ones - no stage reads them, so changing
     one re-evaluates a trained pipeline without retraining anything. Other methods ignore them.
 
@@ -195,8 +196,6 @@ class ActorConfig:
         """These settings with ``overrides`` (``{name: value}``, from a bundle's manifest or a
         command line) applied and checked; raises :class:`~d2t2.errors.ConfigError` naming
         ``where.<name>`` for an unknown name or a bad value."""
-        from d2t2.errors import ConfigError
-
         names = [f.name for f in fields(self)]
         unknown = sorted(set(overrides) - set(names))
         if unknown:

@@ -1,5 +1,5 @@
 """A finished pipeline's policy bundle: the modules its method deploys and the manifest that
-says how to run them (:mod:`d2t2.serving.bundle`)."""
+says how to run them (:mod:`d2t2.bundle`)."""
 
 from __future__ import annotations
 
@@ -7,23 +7,16 @@ from pathlib import Path
 from typing import Any
 
 from d2t2.config.load import to_dict
-from d2t2.config.schema import ExperimentConfig
 from d2t2.home import config_hash, inside, safe_name
-from d2t2.methods import Method
-from d2t2.pipeline.dataset import PreparedData
+from d2t2.pipeline.context import RunContext
 
 
-def manifest_for(
-    experiment: str,
-    cfg: ExperimentConfig,
-    method: Method,
-    data: PreparedData,
-    stage_keys: dict[str, str],
-) -> dict[str, Any]:
+def manifest_for(run: RunContext, stage_keys: dict[str, str]) -> dict[str, Any]:
+    cfg, method, data = run.config, run.method, run.data
     store = data.store
     returns = store.episode_returns()
     return {
-        "experiment": safe_name(experiment, "experiment name"),
+        "experiment": safe_name(run.experiment, "experiment name"),
         "method": method.name,
         "conditioning": method.token,
         "context_length": cfg.data.context_length,
@@ -51,24 +44,25 @@ def manifest_for(
 
 
 def export_bundle(
-    experiment: str,
-    cfg: ExperimentConfig,
-    method: Method,
-    data: PreparedData,
+    run: RunContext,
     modules: dict[str, Any],
     stage_keys: dict[str, str],
-    home: Path,
+    *,
+    root: Path | None = None,
     folder: str | None = None,
 ) -> Path:
-    """Write the bundle of ``method.bundle_modules`` under ``home/bundles/<experiment>/<key of
-    its stages, evaluation and actor settings>`` (or ``folder``)."""
-    from d2t2.serving.bundle import save_bundle
+    """Write the bundle of the method's ``bundle_modules`` under ``<root, by default the run's
+    home>/bundles/<experiment>/<key of its stages, evaluation and actor settings>`` (or
+    ``folder``)."""
+    from d2t2.bundle import save_bundle
 
-    manifest = manifest_for(experiment, cfg, method, data, stage_keys)
-    deployed = {name: modules[name] for name in method.bundle_modules}
+    cfg = run.config
+    manifest = manifest_for(run, stage_keys)
+    deployed = {name: modules[name] for name in run.method.bundle_modules}
     run_key = folder or config_hash(
         stage_keys, to_dict(cfg.evaluation), to_dict(cfg.env), to_dict(cfg.actor)
     )
+    home = run.home if root is None else root
     return save_bundle(inside(home, "bundles", manifest["experiment"], run_key), deployed, manifest)
 
 

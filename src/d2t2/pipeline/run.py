@@ -28,13 +28,8 @@ from d2t2.config.load import load_experiment, parse_overrides
 from d2t2.config.schema import ExperimentConfig, TrainerConfig
 from d2t2.home import d2t2_home, file_lock, inside
 from d2t2.methods import Method, get_method
-from d2t2.pipeline.stage_runner import (
-    StageResult,
-    run_stage,
-    stage_batch_size,
-    stage_key,
-    stage_params,
-)
+from d2t2.pipeline.context import RunContext
+from d2t2.pipeline.stage_runner import StagePlan, StageResult, plan_stage, run_stage
 
 #: What ``--smoke`` shrinks: a handful of steps per stage, a small dataset, two episodes of
 #: evaluation. Stage budgets are set per configured stage and the recipe's own costs by its
@@ -62,11 +57,12 @@ class PipelineResult:
     tracking: Any = None
 
 
-def smoke_overrides(experiment: str) -> dict[str, Any]:
-    """Overrides that make any experiment finish in seconds (tests, install checks)."""
+def smoke_overrides(experiment: str | Any) -> dict[str, Any]:
+    """Overrides that make any experiment (a name, or its composed config) finish in seconds
+    (tests, install checks)."""
     from d2t2.collect import get_recipe
 
-    cfg = load_experiment(experiment)
+    cfg = load_experiment(experiment) if isinstance(experiment, str) else experiment
     overrides: dict[str, Any] = dict(SMOKE_DATA)
     if cfg.data.recipe is not None:
         for key, value in get_recipe(cfg.data.recipe).smoke_params.items():
@@ -98,10 +94,11 @@ def quiet_lightning() -> None:
 def resolve_config(
     experiment: str, overrides: Sequence[str] | Mapping[str, Any] = (), smoke: bool = False
 ) -> ExperimentConfig:
-    """The validated config of a run: ``--smoke`` budgets, then the user's overrides."""
-    pairs: dict[str, Any] = smoke_overrides(experiment) if smoke else {}
-    pairs.update(overrides if isinstance(overrides, Mapping) else parse_overrides(overrides))
-    return apply_precision(load_experiment(experiment, pairs))
+    """The validated config of a run, loaded once: ``--smoke`` budgets for the experiment as
+    composed, then the user's overrides."""
+    pairs = dict(overrides) if isinstance(overrides, Mapping) else parse_overrides(overrides)
+    profile = smoke_overrides if smoke else None
+    return apply_precision(load_experiment(experiment, pairs, profile))
 
 
 def apply_precision(cfg: ExperimentConfig) -> ExperimentConfig:
@@ -148,8 +145,9 @@ def run_pipeline(
     """Train every stage of the experiment's method (reusing cached ones), export a bundle,
     evaluate it (``evaluate``), log the run to MLflow and register the bundle (``register``).
 
-    ``rungs`` (policy steps) with ``report``: the policy is evaluated at each of those steps of
-    its one training and ``report(step, metrics)`` is called (ASHA sweeps, docs/sweeps.md)."""
+    ``rungs`` (steps of the method's last stage, the policy) with ``report``: that stage is
+    evaluated at each of those steps of its one training and ``report(step, metrics)`` is
+    called (ASHA sweeps, docs/sweeps.md)."""
     import lightning as L
     import torch
 
@@ -159,25 +157,36 @@ def run_pipeline(
 
     quiet_lightning()
     cfg = resolve_config(experiment, overrides, smoke)
-    method = get_method(cfg.method)
-    home = (home or d2t2_home()).resolve()
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     torch.set_num_threads(cfg.torch_threads)
-    data = prepare_data(cfg)
-    results = train_stages(experiment, cfg, method, data, home, progress, rungs, report)
+    run = RunContext(
+        experiment,
+        cfg,
+        get_method(cfg.method),
+        prepare_data(cfg),
+        (home or d2t2_home()).resolve(),
+        progress,
+    )
+    results = train_stages(run, rungs, report)
 
     modules = {n: r.module for n, r in results.items()}
     keys = {n: r.key for n, r in results.items()}
     # Concurrent sweep trials can map to the same bundle and evaluation folders (both keyed by
     # stage keys / evaluation settings only): one trial at a time exports, evaluates and logs.
-    with file_lock(inside(home, "bundles", experiment, "export")):
-        bundle_path = export_bundle(experiment, cfg, method, data, modules, keys, home)
+    with file_lock(inside(run.home, "bundles", experiment, "export")):
+        bundle_path = export_bundle(run, modules, keys)
         result = PipelineResult(
-            experiment, cfg, method, data.dataset_id, data.digest, results, bundle_path
+            experiment,
+            cfg,
+            run.method,
+            run.data.dataset_id,
+            run.data.digest,
+            results,
+            bundle_path,
         )
         if evaluate:
             result.evaluation, result.evaluation_dir = evaluate_pipeline_bundle(
-                result, home, progress
+                result, run.home, progress
             )
         # Logged and registered only now that the bundle exists: no half-registered version.
         result.tracking = log_pipeline(result, register=register)
@@ -185,57 +194,46 @@ def run_pipeline(
 
 
 def train_stages(
-    experiment: str,
-    cfg: ExperimentConfig,
-    method: Method,
-    data,
-    home: Path,
-    progress: bool,
-    rungs: Sequence[int] = (),
-    report: RungReport | None = None,
+    run: RunContext, rungs: Sequence[int] = (), report: RungReport | None = None
 ) -> dict[str, StageResult]:
     """The method's stages in order, each trained or loaded from the cache, each attaching its
     label columns to the DataModule for the next."""
-    from d2t2.pipeline.dataset import labels_digest
-    from d2t2.stages import STAGES
-
     results: dict[str, StageResult] = {}
-    for name in method.stages:
+    dm = run.data.dm
+    for name in run.method.stages:
         upstream = {n: r.module for n, r in results.items()}
-        params, trainer_steps = stage_params(name, cfg, data.facts, method, upstream)
-        key = stage_key(name, params, cfg, data.digest, labels_digest(data.dm.trajectories))
-        directory = inside(home, "stages", name, key)
-        callbacks = []
-        if name == "policy" and rungs and report is not None:
-            from d2t2.pipeline.rungs import RungEvaluations
-
-            def evaluate_now(policy, upstream=upstream):
-                return evaluate_live_policy(experiment, cfg, method, data, upstream, policy)
-
-            callbacks.append(RungEvaluations(rungs, report, directory, cfg, evaluate_now))
+        plan = plan_stage(name, run, upstream)
+        callbacks = rung_callbacks(run, plan, upstream, rungs, report)
         # Concurrent sweep trials sharing a stage: one trains it, the others wait and load it.
-        shared_batch_size = data.dm.batch_size
-        data.dm.batch_size = stage_batch_size(name, cfg)
+        shared_batch_size, dm.batch_size = dm.batch_size, plan.batch_size
         try:
-            with file_lock(directory):
-                results[name] = run_stage(
-                    name,
-                    STAGES[cfg.stages[name].kind],
-                    params,
-                    trainer_steps,
-                    cfg.stages[name].trainer,
-                    data.dm,
-                    directory,
-                    steering_gamma=cfg.steering_gamma,
-                    progress=progress,
-                    callbacks=callbacks,
-                )
+            with file_lock(plan.directory):
+                results[name] = run_stage(plan, dm, progress=run.progress, callbacks=callbacks)
         finally:
-            data.dm.batch_size = shared_batch_size
+            dm.batch_size = shared_batch_size
         if results[name].cached:
             for callback in callbacks:
                 callback.replay()
     return results
+
+
+def rung_callbacks(
+    run: RunContext,
+    plan: StagePlan,
+    upstream: dict[str, Any],
+    rungs: Sequence[int],
+    report: RungReport | None,
+) -> list[Any]:
+    """ASHA's evaluations at ``rungs`` during the method's last stage (the one that makes the
+    actor's module), none for the stages before it."""
+    if not rungs or report is None or plan.name != run.method.stages[-1]:
+        return []
+    from d2t2.pipeline.rungs import RungEvaluations
+
+    def evaluate_now(module):
+        return evaluate_live_stage(run, {**upstream, plan.name: module}, module)
+
+    return [RungEvaluations(rungs, report, plan.directory, run.config, evaluate_now)]
 
 
 def evaluate_bundle_under(cfg: ExperimentConfig, bundle_path: Path, progress: bool):
@@ -253,31 +251,22 @@ def evaluate_bundle_under(cfg: ExperimentConfig, bundle_path: Path, progress: bo
     )
 
 
-def evaluate_live_policy(
-    experiment: str,
-    cfg: ExperimentConfig,
-    method: Method,
-    data,
-    modules: dict[str, Any],
-    policy,
-) -> dict[str, float]:
-    """Export the policy being trained (as it is now) with the finished upstream stages into a
-    scratch bundle and evaluate it under the experiment's evaluation config."""
+def evaluate_live_stage(run: RunContext, modules: dict[str, Any], stage) -> dict[str, float]:
+    """Export the stage being trained (as it is now, one of ``modules``) with the finished
+    upstream stages into a scratch bundle and evaluate it under the experiment's evaluation
+    config."""
     import tempfile
 
     from d2t2.pipeline.export import export_bundle
 
-    was_training = policy.training
-    policy.eval()
+    was_training = stage.training
+    stage.eval()
     try:
         with tempfile.TemporaryDirectory(prefix="d2t2-rung-") as scratch:
-            modules = {**modules, "policy": policy}
-            path = export_bundle(
-                experiment, cfg, method, data, modules, {}, Path(scratch), folder="bundle"
-            )
-            evaluation = evaluate_bundle_under(cfg, path, progress=False)
+            path = export_bundle(run, modules, {}, root=Path(scratch), folder="bundle")
+            evaluation = evaluate_bundle_under(run.config, path, progress=False)
     finally:
-        policy.train(was_training)
+        stage.train(was_training)
     return {k: float(v) for k, v in evaluation.metrics.items()}
 
 

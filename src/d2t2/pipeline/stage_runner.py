@@ -22,8 +22,16 @@ import numpy as np
 
 from d2t2.config.load import to_dict
 from d2t2.config.schema import ExperimentConfig, TrainerConfig
-from d2t2.home import atomic_path, atomic_savez, atomic_write_json, atomic_write_text, config_hash
+from d2t2.home import (
+    atomic_path,
+    atomic_savez,
+    atomic_write_json,
+    atomic_write_text,
+    config_hash,
+    inside,
+)
 from d2t2.methods import Method
+from d2t2.pipeline.context import RunContext
 from d2t2.stages.common import DataFacts
 
 log = logging.getLogger("d2t2")
@@ -73,49 +81,75 @@ def stage_key(
     return config_hash(name, params, trainer, loader, dataset, cfg.seed, inputs)
 
 
-def run_stage(
-    name: str,
-    stage_cls,
-    params: dict[str, Any],
-    trainer_steps: int,
-    trainer_cfg: TrainerConfig,
-    dm,
-    directory: Path,
-    *,
-    steering_gamma: float,
-    progress: bool,
-    callbacks: Sequence[Any] = (),
-) -> StageResult:
-    """Train the stage (or load it from ``directory``), then attach its label columns to
+@dataclass(frozen=True)
+class StagePlan:
+    """Everything one stage of a run is trained (or loaded) from: :func:`plan_stage`."""
+
+    name: str
+    stage_cls: type
+    params: dict[str, Any]
+    trainer_steps: int
+    trainer: TrainerConfig
+    batch_size: int
+    directory: Path
+    #: the run settings its derived labels follow, as the stage class names them
+    #: (``label_settings``: the value stage's eq. 4 ``steering_gamma``); not in the key
+    label_settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        return self.directory.name
+
+
+def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePlan:
+    """The plan of stage ``name`` of ``run``, after the ``upstream`` stages' modules."""
+    from d2t2.pipeline.dataset import labels_digest
+    from d2t2.stages import STAGES
+
+    cfg, data = run.config, run.data
+    params, trainer_steps = stage_params(name, cfg, data.facts, run.method, upstream)
+    key = stage_key(name, params, cfg, data.digest, labels_digest(data.dm.trajectories))
+    stage_cls = STAGES[cfg.stages[name].kind]
+    return StagePlan(
+        name,
+        stage_cls,
+        params,
+        trainer_steps,
+        cfg.stages[name].trainer,
+        stage_batch_size(name, cfg),
+        inside(run.home, "stages", name, key),
+        {setting: getattr(cfg, setting) for setting in stage_cls.label_settings},
+    )
+
+
+def run_stage(plan: StagePlan, dm, *, progress: bool, callbacks: Sequence[Any] = ()) -> StageResult:
+    """Train the stage (or load it from ``plan.directory``), then attach its label columns to
     ``dm`` for the stages after it. The caller holds the directory's lock."""
-    result = _load(name, stage_cls, params, directory)
+    result = _load(plan)
     if result is None:
-        result = _train(
-            name, stage_cls, params, trainer_steps, trainer_cfg, dm, directory, progress, callbacks
-        )
+        result = _train(plan, dm, progress, callbacks)
     columns = _cached_labels(
-        directory / "labels.npz", lambda: result.module.compute_labels(dm.trajectories)
+        plan.directory / "labels.npz", lambda: result.module.compute_labels(dm.trajectories)
     )
-    dm.attach_labels(
-        **result.module.derive_labels(columns, dm.trajectories, steering_gamma=steering_gamma)
-    )
+    dm.attach_labels(**result.module.derive_labels(columns, dm.trajectories, **plan.label_settings))
     return result
 
 
 # --- the cache -------------------------------------------------------------------------------
 
 
-def _load(name: str, stage_cls, params: dict[str, Any], directory: Path) -> StageResult | None:
+def _load(plan: StagePlan) -> StageResult | None:
     """The cached stage, or None when it is missing or does not load (then retrained)."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
+    name, directory = plan.name, plan.directory
     done = directory / "done.json"
     if not done.is_file():
         return None
     try:
         info = json.loads(done.read_text())
-        module = stage_cls(**params)
+        module = plan.stage_cls(**plan.params)
         module.load_state_dict(load_file(directory / "model.safetensors"))
     except (OSError, ValueError, RuntimeError, SafetensorError) as err:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
@@ -169,33 +203,15 @@ def _resumable(checkpoint: Path) -> bool:
     return False
 
 
-def _train(
-    name: str,
-    stage_cls,
-    params: dict[str, Any],
-    trainer_steps: int,
-    trainer_cfg: TrainerConfig,
-    dm,
-    directory: Path,
-    progress: bool,
-    callbacks: Sequence[Any],
-) -> StageResult:
+def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> StageResult:
     from safetensors.torch import save_file
 
+    directory = plan.directory
     directory.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(directory / "params.json", params)
-    write_fit_config(directory, stage_cls, params, trainer_steps, dm)
-    module = stage_cls(**params)
-    trainer = build_trainer(
-        name,
-        stage_cls,
-        trainer_cfg,
-        trainer_steps,
-        directory,
-        progress,
-        dm.batches_per_epoch,
-        callbacks,
-    )
+    atomic_write_json(directory / "params.json", plan.params)
+    write_fit_config(plan, dm)
+    module = plan.stage_cls(**plan.params)
+    trainer = build_trainer(plan, progress, dm.batches_per_epoch, callbacks)
     last = directory / "checkpoints" / "last.ckpt"
     trainer.fit(module, datamodule=dm, ckpt_path=str(last) if _resumable(last) else None)
     module.eval()
@@ -209,10 +225,10 @@ def _train(
         save_file(state, tmp)
     (directory / "labels.npz").unlink(missing_ok=True)  # labels of an older training
     atomic_write_json(directory / "done.json", {"metrics": metrics, "steps": trainer.global_step})
-    return StageResult(name, directory.name, directory, module, False, metrics)
+    return StageResult(plan.name, plan.key, directory, module, False, metrics)
 
 
-def write_fit_config(directory: Path, stage_cls, params, trainer_steps: int, dm) -> Path:
+def write_fit_config(plan: StagePlan, dm) -> Path:
     """A LightningCLI config that retrains this stage alone: ``d2t2 fit --config fit.yaml``.
 
     The label columns the stage reads from earlier stages are saved beside it
@@ -229,27 +245,27 @@ def write_fit_config(directory: Path, stage_cls, params, trainer_steps: int, dm)
         "sampling": dm.sampling,
         "batches_per_epoch": dm.batches_per_epoch,
     }
+    directory = plan.directory
     labels = dm.trajectories.labels
     if labels:
         atomic_savez(directory / "input_labels.npz", **labels)
         data["labels"] = str(directory / "input_labels.npz")
     config = {
-        "model": {"class_path": f"d2t2.stages.{stage_cls.__name__}", "init_args": params},
+        "model": {
+            "class_path": f"d2t2.stages.{plan.stage_cls.__name__}",
+            "init_args": plan.params,
+        },
         "data": data,
-        "trainer": {"max_steps": int(trainer_steps), "default_root_dir": str(directory / "fit")},
+        "trainer": {
+            "max_steps": int(plan.trainer_steps),
+            "default_root_dir": str(directory / "fit"),
+        },
     }
     return atomic_write_text(directory / "fit.yaml", yaml.safe_dump(config, sort_keys=False))
 
 
 def build_trainer(
-    name: str,
-    stage_cls,
-    trainer_cfg: TrainerConfig,
-    trainer_steps: int,
-    directory: Path,
-    progress: bool,
-    batches_per_epoch: int,
-    callbacks: Sequence[Any] = (),
+    plan: StagePlan, progress: bool, batches_per_epoch: int, callbacks: Sequence[Any] = ()
 ):
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -257,6 +273,8 @@ def build_trainer(
     from d2t2.pipeline.progress import progress_callback
     from d2t2.tracking import stage_logger
 
+    name, trainer_cfg, trainer_steps = plan.name, plan.trainer, plan.trainer_steps
+    directory = plan.directory
     checkpoints = ModelCheckpoint(
         dirpath=directory / "checkpoints",
         save_last=True,
@@ -278,7 +296,7 @@ def build_trainer(
         devices=trainer_cfg.devices,
         precision=trainer_cfg.precision,
         gradient_clip_val=(
-            trainer_cfg.gradient_clip_val if stage_cls.trainer_clips_gradients else None
+            trainer_cfg.gradient_clip_val if plan.stage_cls.trainer_clips_gradients else None
         ),
         log_every_n_steps=trainer_cfg.log_every_n_steps,
         logger=stage_logger(name, to_dict(trainer_cfg), directory),
@@ -292,8 +310,10 @@ def build_trainer(
 
 __all__ = [
     "LOADER_KEYS",
+    "StagePlan",
     "StageResult",
     "build_trainer",
+    "plan_stage",
     "run_stage",
     "stage_batch_size",
     "stage_key",

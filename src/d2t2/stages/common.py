@@ -13,7 +13,8 @@ What a stage owns (the pipeline reads it, never branches on a stage's name):
 :meth:`StageModule.params_from_data`, :meth:`~StageModule.budget` (how a config's ``max_steps``
 becomes the Trainer's), :meth:`~StageModule.param_problems` (value ranges), ``produces`` and
 :meth:`~StageModule.compute_labels` / :meth:`~StageModule.derive_labels` (the label columns it
-gives later stages), and :attr:`~StageModule.reads` (the label columns its batches carry).
+gives later stages, with ``label_settings`` the run settings they follow), and
+:attr:`~StageModule.reads` (the label columns its batches carry).
 
 Divergence. A non-finite loss raises :class:`TrainingDivergedError` *before* the optimiser
 step. Lightning's checkpoint callback saves only at the end of a step or epoch, so the last
@@ -176,6 +177,9 @@ class StageModule(L.LightningModule):
     derived_params: ClassVar[tuple[str, ...]] = ("obs_dim", "obs_mean", "obs_std")
     #: label columns this stage gives the stages after it
     produces: ClassVar[tuple[str, ...]] = ()
+    #: experiment settings (``ExperimentConfig`` fields) its :meth:`derive_labels` follows;
+    #: the pipeline passes exactly these, and they stay out of the stage's cache key
+    label_settings: ClassVar[tuple[str, ...]] = ()
     #: trains under bf16 mixed precision when the run resolves ``precision`` to bf16
     #: (d2t2.pipeline.run.apply_precision); the transformers do, the small MLP stages do not
     mixed_precision: ClassVar[bool] = False
@@ -248,11 +252,11 @@ class StageModule(L.LightningModule):
         return {}
 
     def derive_labels(
-        self, columns: Mapping[str, np.ndarray], store, *, steering_gamma: float
+        self, columns: Mapping[str, np.ndarray], store, **settings: Any
     ) -> dict[str, np.ndarray]:
         """The label columns attached for later stages, from the cached ``columns`` and cheap
-        recomputations that depend on run settings rather than on training (eq. 4's
-        ``steering_gamma``)."""
+        recomputations that depend on run settings rather than on training: ``settings`` are
+        the experiment settings the class names in :attr:`label_settings`."""
         return {name: np.asarray(columns[name], dtype=np.float32) for name in self.produces}
 
     # --- normalisation -------------------------------------------------------------------

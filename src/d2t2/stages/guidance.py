@@ -19,7 +19,7 @@ k-means centres. g_zeta then gives p(code | s_{t-k..t}), a distribution over tar
 actually pursued from such histories, instead of their mean (which no training target looked
 like: docs/methods.md, "Hindsight targets do not fix it either"); the policy is trained on the
 codebook entry of its own G_t (label ``guidance_code``), so training and evaluation tokens are
-the same finite set. The steering actor (:class:`d2t2.evaluation.policies.SteeringActor`) picks
+the same finite set. The steering actor (:class:`d2t2.actors.SteeringActor`) picks
 among the likely codes by the critic's Q of the action each one makes the policy take; how it
 picks is the experiment's ``actor:`` section (:class:`d2t2.config.ActorConfig`), read at
 evaluation only, so it is no parameter of this stage.
@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchmetrics import MeanMetric
 
+from d2t2.conditioning import Token, in_batches, step_tokens
 from d2t2.nn import KVCache
 from d2t2.stages.common import (
     ADVANTAGE_COLUMNS,
@@ -252,13 +253,9 @@ class GuidanceStage(TransformerStage):
         advantage = ADVANTAGE_COLUMNS if self.hparams.weighting == "advantage" else ()
         return (self.hparams.target_column, *advantage)
 
-    def derive_labels(
-        self, columns: Mapping[str, np.ndarray], store, *, steering_gamma: float
-    ) -> dict[str, np.ndarray]:
+    def derive_labels(self, columns: Mapping[str, np.ndarray], store) -> dict[str, np.ndarray]:
         out = {"guidance": np.asarray(columns["guidance"], dtype=np.float32)}
         if self.codebook_head:
-            from d2t2.conditioning import in_batches
-
             # not cached: the targets follow steering_gamma, not this stage's training; batched,
             # since the nearest-code search holds (rows, codes, obs_dim) at once
             targets = torch.from_numpy(
@@ -271,8 +268,6 @@ class GuidanceStage(TransformerStage):
     def compute_labels(self, store) -> dict[str, np.ndarray]:
         """``guidance``: G_t at every step, from the window ending there - the token the
         evaluation engine computes the same way (:mod:`d2t2.conditioning`)."""
-        from d2t2.conditioning import Token, step_tokens
-
         token = Token("guidance", {"guidance": self})
         return {"guidance": step_tokens(token, store, np.arange(store.num_steps))}
 

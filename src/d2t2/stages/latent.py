@@ -19,6 +19,7 @@ import torch
 from torch import nn
 from torchmetrics import MeanMetric
 
+from d2t2.conditioning import Token, in_batches
 from d2t2.nn import GaussianVAE
 from d2t2.stages.common import StageModule
 
@@ -80,8 +81,6 @@ class LatentStage(StageModule):
         return (self.hparams.input_column,)
 
     def _encode_column(self, column: np.ndarray) -> np.ndarray:
-        from d2t2.conditioning import Token, in_batches
-
         token = Token("latent", {"guidance": None, "latent": self}, check=False)
         rows = torch.from_numpy(np.ascontiguousarray(column))
         return in_batches(lambda r: token.from_guidance(rows[r]), column.shape[0])
@@ -91,9 +90,7 @@ class LatentStage(StageModule):
         evaluation engine computes the D2T2 token (:mod:`d2t2.conditioning`)."""
         return {"latent": self._encode_column(store.labels[self.hparams.input_column])}
 
-    def derive_labels(
-        self, columns: Mapping[str, np.ndarray], store, *, steering_gamma: float
-    ) -> dict[str, np.ndarray]:
+    def derive_labels(self, columns: Mapping[str, np.ndarray], store) -> dict[str, np.ndarray]:
         # not cached: G_t follows steering_gamma, not this stage's training
         out = {
             "latent": np.asarray(columns["latent"], dtype=np.float32),

@@ -10,16 +10,15 @@ without querying out-of-dataset actions:
 with ``L2^tau(u) = |tau - 1(u < 0)| u^2`` and Polyak-averaged target critics. Each loss is one
 named method below, in the order CORL's ``iql.py`` applies them.
 
-Reward scale. exp(beta A) only filters actions when the advantages are O(1): with FrozenLake's
-0/1 episode rewards they are a few hundredths and beta = 3 gives weights ~1, i.e. behaviour
-cloning (docs/results.md, 1b). :func:`corl_reward_scale` is CORL's rule for locomotion,
+Reward scale. exp(beta A) only filters actions when the advantages are O(1): with 0/1 episode
+rewards they are a few hundredths and beta = 3 gives weights ~1, i.e. behaviour cloning.
+:func:`corl_reward_scale` is CORL's rule for locomotion,
 ``max_episode_steps / (max return - min return)`` (rewards ~1 per step); the pipeline passes it
 as ``reward_scale`` unless a config sets one. Training sees ``r * reward_scale``; ``value`` and
 ``q_value`` divide it out, so every label stays in the dataset's reward units.
 
 Time-aware critics (``time_aware=True``). Under a time limit H the optimal policy depends on the
-time left (on 4x4 FrozenLake at p = 0.6 the exact optimum within 100 steps is 0.822, the best
-stationary policy ~0.733). As Pardo et al. (2018, "Time limits in RL") argue, a value function
+time left. As Pardo et al. (2018, "Time limits in RL") argue, a value function
 that is to predict returns under a time limit must see the time, and then the limit is a real
 terminal: V(s, t) and Q(s, a, t) read t / H as an extra input and the TD target is not
 bootstrapped past the time limit (a truncation ends the horizon). The actor stays a function of
@@ -33,22 +32,19 @@ every t; without it the late times, which few episodes reach, are extrapolated. 
 whose dynamics change with time.
 
 Previous observation (``previous_observation=True``). Where one observation does not say how
-the world moves, a Markov critic averages over what it cannot see: on Tailgate a lead that
-brakes and one that accelerates can sit at the same (position, speed), and with the Markov
-critic IQL's own actor crashed in 22-32% of the d_mark-50 episodes (seeds 2-3), two to three
-times the data's 9.6% (docs/methods.md, "A critic that sees the last step"). With the flag the
-critics and the actor read (s_t, s_{t-1}), both normalised by the observation statistics - two
+the world moves, a Markov critic averages over what it cannot see (on Tailgate a lead that
+brakes and one that accelerates can sit at the same position and speed; what that cost is in
+docs/methods.md, "A critic that sees the last step"). With the flag the critics and the actor read (s_t, s_{t-1}), both normalised by the observation statistics - two
 stacked frames, as DQN stacks them for the same reason - with s_{-1} = s_0 at an episode's
 first step: the lead's acceleration is in the input. Every caller passes ``previous`` (the
 transitions view carries ``previous_observations``; the evaluation actors keep the last
 observation).
 
 Bounded targets (``return_min`` / ``return_max``, reward units, off by default). Where the
-task's returns have known bounds (FrozenLake: 0 and 1), the Q regression target r + gamma V(s')
-is clamped to them. Undiscounted bootstrapping (gamma 1) towards a near-max expectile has no
-contraction to keep the critics' noise from compounding: on deterministic FrozenLake with
-expectile 0.99 V(start) reached 2.6 and 4.4 against a maximum of 1, and 1.04-1.05 with the bounds
-(docs/results.md, the value check).
+task's returns have known bounds, the Q regression target r + gamma V(s') is clamped to them.
+Undiscounted bootstrapping (gamma 1) towards a near-max expectile has no contraction to keep
+the critics' noise from compounding (what it did without the bounds: docs/methods.md, deviation
+list, and docs/results.md, the value check).
 
 One update, one optimiser step. The three losses read the parameters as they were before the
 update (V's target critics, Q's target V(s'), the actor's advantages), and each trains its own
@@ -136,6 +132,7 @@ class ValueStage(StageModule):
     )
     #: V(s_t), Q(s_t, a_t) and the steering targets G_t of eq. 4 relabelled with them
     produces = ("value", "q_value", "guidance_target")
+    label_settings = ("steering_gamma",)  # eq. 4's relabelling, not the critic's training
     trainer_clips_gradients = False  # manual optimisation: training_step clips each network
 
     def __init__(
