@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import yaml
 
+from d2t2.bundle import load_bundle
 from d2t2.cli import main
 from d2t2.methods import METHODS
 from d2t2.pipeline import run_pipeline
-from d2t2.serving.bundle import load_bundle
 
 CONFIGURED = [m for m in METHODS if not METHODS[m].diagnostic]
 #: ablations run as `method=NAME` on a task's experiment, once each on the smallest task

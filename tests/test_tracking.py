@@ -18,11 +18,11 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from d2t2 import tracking
+from d2t2.bundle import PICKLE_SUFFIXES, load_bundle
 from d2t2.cli import main
 from d2t2.errors import TrackingError
 from d2t2.pipeline import run_pipeline
 from d2t2.serving import History, predict_actions
-from d2t2.serving.bundle import PICKLE_SUFFIXES, load_bundle
 from tests.mlflow_server import free_port, on_the_server
 
 

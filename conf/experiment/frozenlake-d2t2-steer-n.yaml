@@ -9,8 +9,8 @@
 #   behaviour is epsilon-greedy (epsilon 0.4, mixture 0.1), so the data tries every action
 #   wherever it goes often and the critic is trained on all of them; a threshold on the guided
 #   policy's probabilities under a candidate code - where the action is nearly determined by the
-#   target - only hid the critic's best action (weak data: 0.622 at 0.05 against 0.672 at ~0,
-#   the same stages; docs/methods.md, "Ties and the support on FrozenLake").
+#   target - only hid the critic's best action (measured in docs/methods.md, "Ties and the
+#   support on FrozenLake").
 extends: frozenlake
 method: d2t2-steer-n
 actor:

@@ -1,5 +1,5 @@
-# Ours (with the VAE) on FrozenLake: the actor settings of frozenlake-d2t2-steer-n.yaml
-# (measured there, without the VAE).
+# Ours (with the VAE) on FrozenLake: the actor settings of frozenlake-d2t2-steer-n.yaml (chosen
+# there, without the VAE).
 extends: frozenlake
 method: d2t2-steer
 actor:

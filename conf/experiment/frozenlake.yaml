@@ -12,29 +12,27 @@ data: frozenlake
 stages:
   value:
     config: value
-    # 4x the transitions of data.batch_size per IQL update: the greedy policy of the learned Q
-    # on the weak data succeeds 0.705 exactly on average (0.644 at the bench's 128), IQL's
-    # actor 0.621 (0.637) - benchmarks/diagnostics/value_check.py, docs/results.md
+    # 4x the transitions of data.batch_size per IQL update: the weak data's critic needs them
+    # (benchmarks/diagnostics/value_check.py; figures in docs/results.md, the value check)
     batch_size: 512
     params:
       # issue 16: a sparse goal-reaching task (the IQL paper's AntMaze settings: a high
       # expectile, beta 10) on rewards scaled by CORL's rule (x 100 here), and a critic that
-      # sees the time left: the optimum within the 100-step limit is time-dependent (0.822
-      # against ~0.733 for the best stationary policy at p = 0.6). FrozenLake's dynamics do not
+      # sees the time left: the optimum within the 100-step limit is time-dependent (more than
+      # the best stationary policy gets; docs/methods.md). FrozenLake's dynamics do not
       # change with time, so every transition trains the critic at every time (time_relabel),
       # undiscounted (gamma 1: the finite horizon is the objective). docs/methods.md.
       # Expectile 0.99, not the paper's 0.9: V is an expectile over the data's actions, and an
       # epsilon-greedy behaviour rarely takes the best one; at 0.95 IQL's own fixed point on
       # the data stays well below the optimum (benchmarks/diagnostics/value_check.py). With
       # gamma 1 a near-max expectile needs the targets bounded by the returns the task can
-      # have (0 and 1): unbounded, V(start) diverged to 2.6-4.4 at p = 1. docs/results.md.
+      # have (0 and 1): unbounded, V(start) diverged at p = 1 (docs/results.md, the value check).
       expectile: 0.99
       return_min: 0
       return_max: 1
       beta: 10.0
-      # 96 wide, not 128: the same critic on the value check at 0.57x the FLOPs (argmax Q
-      # 0.740 / 0.702 / 0.771 exactly on the epsilon-greedy / weak / mixture data against
-      # 0.747 / 0.705 / 0.771; docs/benchmarks.md, "Choosing the defaults")
+      # 96 wide, not 128: as good a critic on the value check at 0.57x the FLOPs
+      # (docs/benchmarks.md, "Choosing the defaults")
       hidden_dim: 96
       gamma: 1.0
       time_aware: true

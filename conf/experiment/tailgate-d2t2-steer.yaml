@@ -1,4 +1,4 @@
-# Ours (with the VAE) on Tailgate: as tailgate-d2t2-steer-n.yaml (measured there, without the VAE).
+# Ours (with the VAE) on Tailgate: the settings of tailgate-d2t2-steer-n.yaml, plus the VAE.
 extends: tailgate
 method: d2t2-steer
 stages:
@@ -14,7 +14,6 @@ stages:
   policy:
     params:
       weighting: advantage
-      # exp(0.5 A) rather than exp(A): over the 5 bench seeds 0 crashes at d_mark 40 instead of
-      # 1 of 500, and 0.584 instead of 0.560 at d_mark 50 (docs/methods.md, "A critic that sees
-      # the last step")
+      # exp(0.5 A) rather than exp(A): why, with the measurements, in docs/methods.md ("A critic
+      # that sees the last step")
       adv_beta: 0.5

@@ -1,5 +1,7 @@
 """Expected errors: the CLI prints them as one line and exits with code 2, no traceback."""
 
+import sys
+
 
 class D2T2Error(Exception):
     """Base class of every error a user can fix (bad input, bad config, unreachable server)."""
@@ -27,8 +29,6 @@ def run_guarded(call) -> int:
     """Run ``call()`` (a command handler) and return its exit code; expected errors become one
     line on stderr and their exit code (2), Ctrl-C 130. Anything else is a bug and keeps its
     traceback."""
-    import sys
-
     try:
         return call()
     except D2T2Error as err:

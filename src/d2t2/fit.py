@@ -17,7 +17,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from d2t2.errors import ConfigError
+from d2t2.errors import ConfigError, run_guarded
+from d2t2.tracking import fit_logger
+
+# torch, lightning, yaml and the stage registry (torch) are imported inside the functions, once
+# a command needs them: importing this module stays light.
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
@@ -144,8 +148,6 @@ def run_fit_cli(argv: Sequence[str]) -> int:
             # Lightning's default logger (TensorBoard/CSV) becomes the MLflow run every d2t2
             # fit is tracked in; a logger the user chose with --trainer.logger is left alone.
             if self.config[self.subcommand]["trainer"].get("logger") in (None, True):
-                from d2t2.tracking import fit_logger
-
                 text = self.parser.dump(self.config, skip_none=False)
                 self.trainer.logger = fit_logger(type(self.model).__name__, text)
 
@@ -163,8 +165,6 @@ def run_fit_cli(argv: Sequence[str]) -> int:
 
 
 def main() -> None:  # pragma: no cover - `python -m d2t2.fit` (torchrun launches this)
-    from d2t2.errors import run_guarded
-
     sys.exit(run_guarded(lambda: run_fit_cli(sys.argv[1:])))  # expected errors: one line, 2
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import Literal
 
+# torch is imported inside the functions, once a precision is resolved: importing stays light.
+
 Precision = Literal["bf16", "fp32"]
 PRECISION_SETTINGS = ("auto", "bf16", "fp32")
 #: the Lightning Trainer precision of each resolved setting, for the stages that take it

@@ -23,6 +23,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from d2t2.errors import ConfigError
 
 #: Names that become one path component: letters, digits, '.', '_', '-', not starting with '.'.
@@ -48,8 +50,6 @@ def config_hash(*parts: Any) -> str:
 
 def arrays_digest(*arrays: Any) -> str:
     """SHA-256 over the raw bytes of numpy arrays (16 hex digits)."""
-    import numpy as np
-
     h = hashlib.sha256()
     for array in arrays:
         h.update(np.ascontiguousarray(array).view(np.uint8))
@@ -63,7 +63,7 @@ def arrays_digest(*arrays: Any) -> str:
 def file_lock(path: Path) -> Iterator[None]:
     """Hold an exclusive lock on ``<path>.lock`` (processes on this machine, or on a shared
     filesystem): concurrent trials of a sweep make a dataset or train a stage once."""
-    from filelock import FileLock
+    from filelock import FileLock  # only once a lock is taken: every command imports home
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -116,8 +116,6 @@ def atomic_write_json(path: Path, obj: Any) -> Path:
 
 def atomic_savez(path: Path, **arrays: Any) -> Path:
     """``np.savez`` into place atomically (a kill never leaves a truncated zip)."""
-    import numpy as np
-
     with atomic_path(path, suffix=".npz") as tmp, tmp.open("wb") as fh:
         np.savez(fh, **arrays)
     return Path(path)

@@ -49,8 +49,10 @@ from pathlib import Path
 from typing import Any
 
 from d2t2 import tracking
-from d2t2.config import EvaluationConfig
+from d2t2.bundle import load_bundle
+from d2t2.config import ActorConfig, EvaluationConfig
 from d2t2.errors import ConfigError, D2T2Error, ModelError, TrackingError
+from d2t2.evaluation import evaluate_bundle, write_results
 from d2t2.evaluation.metrics import HEADLINE_METRICS
 from d2t2.home import config_hash
 from d2t2.tracking import VersionRef
@@ -147,8 +149,6 @@ def run_worker(
     if alias is not None and all_versions:
         raise ConfigError("--alias and --all-versions exclude each other")
     if actor:
-        from d2t2.config import ActorConfig
-
         ActorConfig().with_overrides(actor)  # a bad name fails before any version
     overrides = {"episodes": episodes, "num_envs": num_envs, "seed": seed, "actor": actor}
     tracking.check_reachable()
@@ -296,9 +296,7 @@ def _evaluate(
     bundle: Path, settings: EvaluationSettings, out_dir: Path, progress: bool
 ) -> tuple[dict[str, float], str]:
     """Run the evaluation engine; its numeric metrics and config hash. Files go to out_dir."""
-    from d2t2.evaluation import evaluate_bundle, write_results
-    from d2t2.evaluation.policies import bundle_method
-    from d2t2.serving.bundle import load_bundle
+    from d2t2.actors import bundle_method  # loads torch: importing the worker stays light
 
     loaded = load_bundle(bundle)
     steering = bundle_method(loaded).actor == "steering"

@@ -26,6 +26,8 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
+from d2t2 import __version__
+
 # Minari's id grammar, ``(namespace/)name-vN``, with the version made mandatory: an id without
 # one would be stored under a name ``minari.load_dataset`` then resolves differently. One
 # grammar for the loaders and the recipes.
@@ -40,6 +42,8 @@ from d2t2.data.sources import (
 from d2t2.envs.outcomes import outcome_rates
 from d2t2.errors import ConfigError, DatasetError
 from d2t2.home import atomic_write_text, file_lock
+
+# minari and rich are imported inside the functions that use them: importing a recipe stays light.
 
 Policy = Callable[[Any, int], Any]
 """``policy(observation, t) -> action``; t is the step index within the episode."""
@@ -396,8 +400,6 @@ def write_dataset(dataset_id: str, collected: Collected, recipe_record: dict[str
     """
     import minari
     from minari.namespace import NAMESPACE_METADATA_FILENAME
-
-    from d2t2 import __version__
 
     paths = dataset_paths(dataset_id)
     with file_lock(paths.lock):

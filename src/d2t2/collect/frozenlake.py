@@ -149,71 +149,122 @@ def _mixture_greedy(parts: list[tuple[float, np.ndarray]], desc, p: float, horiz
     return weighted.argmax(axis=-1)
 
 
-def _collect(params: FrozenLakeParams, seed: int, episodes: int, advance) -> Collected:
-    env = gym.make(FROZENLAKE_ID, **params.env_kwargs())
-    desc = resolve_desc(params.map_name)
-    horizon = env.spec.max_episode_steps or DEFAULT_HORIZON
-    rng = np.random.default_rng(seed)
-    trans, reward, terminal, start = transition_model(desc, params.p)
-    values, optimal = finite_horizon_value_iteration(trans, reward, terminal, horizon)
-    n_s, n_a = trans.shape[:2]
-    eps = params.eps
+@dataclass(frozen=True)
+class _Lake:
+    """One FrozenLake's true model: its map, time limit and exact optimum (value iteration)."""
 
-    def success(greedy: np.ndarray, epsilon: float = 0.0) -> float:
-        return policy_success_probability(_eps_greedy(greedy, epsilon), desc, params.p, horizon)
+    desc: list[str]
+    p: float
+    horizon: int
+    start: np.ndarray  # (S,) start-state distribution
+    values: np.ndarray  # (H+1, S) optimal success probability with t steps left
+    optimal: np.ndarray  # (H, S) the optimal policy's actions
+    n_s: int
+    n_a: int
 
-    facts: dict = {}
+    @classmethod
+    def of(cls, params: FrozenLakeParams, horizon: int) -> _Lake:
+        desc = resolve_desc(params.map_name)
+        trans, reward, terminal, start = transition_model(desc, params.p)
+        values, optimal = finite_horizon_value_iteration(trans, reward, terminal, horizon)
+        n_s, n_a = trans.shape[:2]
+        return cls(desc, params.p, horizon, start, values, optimal, n_s, n_a)
+
+    def success(self, probs: np.ndarray) -> float:
+        """Exact success probability within the time limit of a policy's action probabilities."""
+        return policy_success_probability(probs, self.desc, self.p, self.horizon)
+
+    def greedy_success(self, greedy: np.ndarray, epsilon: float = 0.0) -> float:
+        return self.success(_eps_greedy(greedy, epsilon))
+
+
+@dataclass(frozen=True)
+class _Behaviour:
+    """The greedy policies the episodes follow, epsilon aside, and each one's share of them."""
+
+    policies: list[np.ndarray]  # (H, S) actions each
+    shares: list[float]
+    trained: str  # how the policies were obtained, for the description
+    facts: dict  # exact figures of the mixture's parts, for the metadata
+
+    @property
+    def mixed(self) -> bool:
+        return len(self.policies) > 1
+
+
+def _behaviour(params: FrozenLakeParams, lake: _Lake, rng: np.random.Generator) -> _Behaviour:
     if params.behaviour in ("qlearning", "weak"):
         sweeps = params.q_sweeps if params.behaviour == "qlearning" else params.weak_sweeps
-        q = q_learning(desc, params.p, sweeps, params.gamma, rng)
-        policies = [np.broadcast_to(q.argmax(axis=1), (horizon, n_s))]
-        shares = [1.0]
-        trained = f"tabular Q-learning ({sweeps} sweeps, gamma {params.gamma:g})"
-    elif params.behaviour == "optimal":
-        policies, shares = [optimal], [1.0]
-        trained = f"the exact {horizon}-step optimal policy (value iteration)"
-    else:
-        risky = np.broadcast_to(shortest_path_policy(desc), (horizon, n_s))
-        policies, shares = [risky, optimal], [params.risky_share, 1.0 - params.risky_share]
-        trained = (
-            f"a mixture: {params.risky_share:g} of the episodes follow the risky shortest path "
-            f"of the deterministic map, the rest the exact {horizon}-step optimal policy"
+        q = q_learning(lake.desc, params.p, sweeps, params.gamma, rng)
+        return _Behaviour(
+            policies=[np.broadcast_to(q.argmax(axis=1), (lake.horizon, lake.n_s))],
+            shares=[1.0],
+            trained=f"tabular Q-learning ({sweeps} sweeps, gamma {params.gamma:g})",
+            facts={},
         )
-        facts = {
+    if params.behaviour == "optimal":
+        return _Behaviour(
+            policies=[lake.optimal],
+            shares=[1.0],
+            trained=f"the exact {lake.horizon}-step optimal policy (value iteration)",
+            facts={},
+        )
+    risky = np.broadcast_to(shortest_path_policy(lake.desc), (lake.horizon, lake.n_s))
+    return _Behaviour(
+        policies=[risky, lake.optimal],
+        shares=[params.risky_share, 1.0 - params.risky_share],
+        trained=(
+            f"a mixture: {params.risky_share:g} of the episodes follow the risky shortest path "
+            f"of the deterministic map, the rest the exact {lake.horizon}-step optimal policy"
+        ),
+        facts={
             "risky_share": params.risky_share,
-            "risky_success": success(risky),
-            "risky_success_expected": success(risky, eps),
-            "good_success": success(optimal),
-            "good_success_expected": success(optimal, eps),
-        }
+            "risky_success": lake.greedy_success(risky),
+            "risky_success_expected": lake.greedy_success(risky, params.eps),
+            "good_success": lake.greedy_success(lake.optimal),
+            "good_success_expected": lake.greedy_success(lake.optimal, params.eps),
+        },
+    )
 
-    def behaviour_of(greedy: np.ndarray):
-        def act(obs, t):
-            if rng.random() < eps:
-                return int(rng.integers(n_a))
-            return int(greedy[min(t, horizon - 1), int(np.argmax(obs))])
 
-        return act
+def _epsilon_greedy_actor(greedy: np.ndarray, eps: float, lake: _Lake, rng: np.random.Generator):
+    def act(obs, t):
+        if rng.random() < eps:
+            return int(rng.integers(lake.n_a))
+        return int(greedy[min(t, lake.horizon - 1), int(np.argmax(obs))])
 
+    return act
+
+
+def _roll_episodes(
+    env, behaviour: _Behaviour, eps: float, lake: _Lake, rng, seed: int, episodes: int, advance
+) -> tuple[list, list[int]]:
+    """The episodes' buffers and the index of the policy each one followed. One generator draws
+    the part, then the actions, episode after episode: the same seed gives the same data."""
     buffers, followed = [], []
     for e in range(episodes):
-        part = 0 if len(policies) == 1 else int(rng.random() >= shares[0])
+        part = 0 if not behaviour.mixed else int(rng.random() >= behaviour.shares[0])
         followed.append(part)
-        buffer, _ = rollout(env, behaviour_of(policies[part]), seed=seed if e == 0 else None)
+        actor = _epsilon_greedy_actor(behaviour.policies[part], eps, lake, rng)
+        buffer, _ = rollout(env, actor, seed=seed if e == 0 else None)
         buffers.append(buffer)
         advance()
+    return buffers, followed
 
-    parts = [(w, _eps_greedy(g, eps)) for w, g in zip(shares, policies, strict=True)]
-    greedy = policies[0] if len(policies) == 1 else _mixture_greedy(parts, desc, params.p, horizon)
-    ref_max = float(start @ values[horizon])
-    ref_min = policy_success_probability(np.full((n_s, n_a), 1.0 / n_a), desc, params.p, horizon)
-    greedy_success = success(greedy)
-    expected = sum(
-        w * policy_success_probability(probs, desc, params.p, horizon) for w, probs in parts
-    )
-    if len(policies) > 1:
-        facts["risky_episodes"] = int(len(followed) - sum(followed))
-    stats = episode_stats(FROZENLAKE_ID, buffers)
+
+def _description(
+    params: FrozenLakeParams,
+    seed: int,
+    lake: _Lake,
+    behaviour: _Behaviour,
+    stats,
+    *,
+    ref_max: float,
+    ref_min: float,
+    greedy_success: float,
+    expected: float,
+) -> str:
+    facts, horizon = behaviour.facts, lake.horizon
     parts_text = ""
     if params.behaviour == "mixture":
         parts_text = (
@@ -221,14 +272,51 @@ def _collect(params: FrozenLakeParams, seed: int, episodes: int, advance) -> Col
             f"{facts['risky_success_expected']:.4f} epsilon-greedy, good policy "
             f"{facts['good_success']:.4f} / {facts['good_success_expected']:.4f}, "
         )
-    description = (
+    return (
         f"Stochastic FrozenLake ({FROZENLAKE_ID}), map {params.map_name}, p = {params.p:g} "
         f"(intended move; the rest splits over the two perpendicular moves), time limit "
-        f"{horizon}. Behaviour: {trained}, epsilon-greedy with epsilon {eps:g}; "
+        f"{horizon}. Behaviour: {behaviour.trained}, epsilon-greedy with epsilon {params.eps:g}; "
         f"seed {seed}. Exact success probabilities within {horizon} steps: optimal "
         f"{ref_max:.4f} (ref_max_score), {parts_text}greedy behaviour {greedy_success:.4f}, "
         f"epsilon-greedy behaviour {expected:.4f}, uniform random {ref_min:.4f} "
         "(ref_min_score). " + describe_stats(stats)
+    )
+
+
+def _collect(params: FrozenLakeParams, seed: int, episodes: int, advance) -> Collected:
+    env = gym.make(FROZENLAKE_ID, **params.env_kwargs())
+    lake = _Lake.of(params, env.spec.max_episode_steps or DEFAULT_HORIZON)
+    rng = np.random.default_rng(seed)
+    eps = params.eps
+    behaviour = _behaviour(params, lake, rng)
+    buffers, followed = _roll_episodes(env, behaviour, eps, lake, rng, seed, episodes, advance)
+
+    parts = [
+        (w, _eps_greedy(g, eps)) for w, g in zip(behaviour.shares, behaviour.policies, strict=True)
+    ]
+    greedy = (
+        _mixture_greedy(parts, lake.desc, params.p, lake.horizon)
+        if behaviour.mixed
+        else behaviour.policies[0]
+    )
+    ref_max = float(lake.start @ lake.values[lake.horizon])
+    ref_min = lake.success(np.full((lake.n_s, lake.n_a), 1.0 / lake.n_a))
+    greedy_success = lake.greedy_success(greedy)
+    expected = sum(w * lake.success(probs) for w, probs in parts)
+    facts = dict(behaviour.facts)
+    if behaviour.mixed:
+        facts["risky_episodes"] = int(len(followed) - sum(followed))
+    stats = episode_stats(FROZENLAKE_ID, buffers)
+    description = _description(
+        params,
+        seed,
+        lake,
+        behaviour,
+        stats,
+        ref_max=ref_max,
+        ref_min=ref_min,
+        greedy_success=greedy_success,
+        expected=expected,
     )
     return Collected(
         episodes=buffers,

@@ -6,6 +6,7 @@ import numpy as np
 
 from d2t2.data.sources import load_trajectories
 from d2t2.data.trajectories import Trajectories
+from d2t2.envs.outcomes import outcome_rates
 
 
 def describe(source: str) -> dict:
@@ -14,8 +15,6 @@ def describe(source: str) -> dict:
 
 
 def summarize(trajectories: Trajectories) -> dict:
-    from d2t2.envs.outcomes import outcome_rates
-
     returns = trajectories.episode_returns()
     lengths = trajectories.episode_lengths
     episode_rewards = np.split(trajectories.rewards, trajectories.episode_starts[1:-1])
@@ -48,6 +47,7 @@ def summarize(trajectories: Trajectories) -> dict:
 
 def render_summary(summary: dict) -> None:
     """Print the summary as a table for people."""
+    # rich only when printing: --json and describe() do without it.
     from rich.console import Console
     from rich.table import Table
 

@@ -217,29 +217,15 @@ def load_minari(dataset_id: str) -> Trajectories:
     recover_dataset(dataset_id)
     local_dir = minari_root() / dataset_id
     if not (local_dir / "data" / "metadata.json").is_file():
-        if not _downloads_allowed():
-            raise DatasetError(
-                f"Minari dataset {dataset_id!r} is not in {minari_root()} and downloads are off; "
-                f"{how_to_get(dataset_id)}"
-            )
-        try:
-            minari.download_dataset(dataset_id)
-        except Exception as err:  # network, unknown remote id, missing extras: all user-fixable
-            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise DatasetError(
-                f"Minari dataset {dataset_id!r} is not in {minari_root()} and could not be "
-                f"downloaded ({reason}); {how_to_get(dataset_id)}"
-            ) from None
-    data_file = local_dir / "data" / "main_data.hdf5"
-    where = str(data_file)
+        _download_minari(dataset_id)
+    where = str(local_dir / "data" / "main_data.hdf5")
     try:
         dataset = minari.load_dataset(dataset_id)
         episodes = list(dataset.iterate_episodes())
     except Exception as err:  # h5py raises OSError/KeyError for zero-byte, truncated, non-HDF5
-        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise DatasetError(
-            f"{where}: cannot read the Minari dataset ({reason}); the file is empty, truncated "
-            "or not HDF5 — regenerate it (`d2t2 data make ... --force`)"
+            f"{where}: cannot read the Minari dataset ({_first_line(err)}); the file is empty, "
+            "truncated or not HDF5 — regenerate it (`d2t2 data make ... --force`)"
         ) from None
 
     obs_space, act_space = dataset.observation_space, dataset.action_space
@@ -249,8 +235,47 @@ def load_minari(dataset_id: str) -> Trajectories:
     if not episodes:
         raise DatasetError(f"{where}: the dataset has no episodes")
     _check_discrete_observations(obs_space, episodes, where)
-    obs_rows, next_rows, act_rows, rew_rows, term_rows, trunc_rows = [], [], [], [], [], []
-    lengths = []
+    env_spec = dataset.spec.env_spec
+    metadata = dataset.storage.metadata
+    return build_trajectories(
+        **_minari_steps(obs_space, episodes, where),
+        observation_space=obs_space,
+        action_space=act_space,
+        obs_layout=layout,
+        where=where,
+        source=dataset_id,
+        env_id=env_spec.id if env_spec is not None else None,
+        env_kwargs=dict(env_spec.kwargs) if env_spec is not None else {},
+        ref_min_score=_optional_float(metadata.get("ref_min_score")),
+        ref_max_score=_optional_float(metadata.get("ref_max_score")),
+    )
+
+
+def _download_minari(dataset_id: str) -> None:
+    """Fetch a dataset that is not local, or say in one line why not and how to get it."""
+    import minari
+
+    if not _downloads_allowed():
+        raise DatasetError(
+            f"Minari dataset {dataset_id!r} is not in {minari_root()} and downloads are off; "
+            f"{how_to_get(dataset_id)}"
+        )
+    try:
+        minari.download_dataset(dataset_id)
+    except Exception as err:  # network, unknown remote id, missing extras: all user-fixable
+        raise DatasetError(
+            f"Minari dataset {dataset_id!r} is not in {minari_root()} and could not be "
+            f"downloaded ({_first_line(err)}); {how_to_get(dataset_id)}"
+        ) from None
+
+
+def _minari_steps(obs_space: gym.Space, episodes: list, where: str) -> dict[str, np.ndarray]:
+    """Minari's episodes (T+1 observations each) as the flat per-step arrays and episode
+    offsets :func:`build_trajectories` takes."""
+    obs_rows, next_rows, lengths = [], [], []
+    per_step: dict[str, list[np.ndarray]] = {
+        name: [] for name in ("actions", "rewards", "terminations", "truncations")
+    }
     for episode in episodes:
         obs = flatten_observations(
             obs_space, episode.observations, f"{where}: observations", dtype=None
@@ -267,32 +292,15 @@ def load_minari(dataset_id: str) -> Trajectories:
             )
         obs_rows.append(obs[:-1])
         next_rows.append(obs[1:])
-        act_rows.append(_episode_array(episode, "actions", steps, where))
-        rew_rows.append(_episode_array(episode, "rewards", steps, where))
-        term_rows.append(_episode_array(episode, "terminations", steps, where))
-        trunc_rows.append(_episode_array(episode, "truncations", steps, where))
+        for name, rows in per_step.items():
+            rows.append(_episode_array(episode, name, steps, where))
         lengths.append(steps)
-
-    env_spec = dataset.spec.env_spec
-    metadata = dataset.storage.metadata
-    return build_trajectories(
-        observations=np.concatenate(obs_rows),
-        next_observations=np.concatenate(next_rows),
-        actions=np.concatenate(act_rows),
-        rewards=np.concatenate(rew_rows),
-        terminations=np.concatenate(term_rows),
-        truncations=np.concatenate(trunc_rows),
-        episode_starts=np.concatenate(([0], np.cumsum(lengths))),
-        observation_space=obs_space,
-        action_space=act_space,
-        obs_layout=layout,
-        where=where,
-        source=dataset_id,
-        env_id=env_spec.id if env_spec is not None else None,
-        env_kwargs=dict(env_spec.kwargs) if env_spec is not None else {},
-        ref_min_score=_optional_float(metadata.get("ref_min_score")),
-        ref_max_score=_optional_float(metadata.get("ref_max_score")),
-    )
+    return {
+        "observations": np.concatenate(obs_rows),
+        "next_observations": np.concatenate(next_rows),
+        **{name: np.concatenate(rows) for name, rows in per_step.items()},
+        "episode_starts": np.concatenate(([0], np.cumsum(lengths))),
+    }
 
 
 def _episode_array(episode, name: str, steps: int, where: str) -> np.ndarray:
@@ -358,6 +366,40 @@ def load_npz(path: str | os.PathLike[str]) -> Trajectories:
     p = Path(path)
     where = str(p)
     arrays = _read_npz(p, where)
+    _check_npz_fields(arrays, where)
+    obs = _as_rows(arrays["observations"])
+    n = arrays["rewards"].shape[0]
+    if n == 0:
+        raise DatasetError(f"{where}: the dataset has no steps")
+    terminations, truncations, episode_starts = _npz_episodes(arrays, n, where)
+    if "next_observations" in arrays:
+        next_obs = _as_rows(arrays["next_observations"])
+    elif obs.shape[0] == n:
+        next_obs = np.concatenate([obs[1:], obs[-1:]])
+        last = episode_starts[1:] - 1
+        next_obs[last] = obs[last]
+    else:
+        next_obs = obs
+    action_space = _npz_action_space(arrays, where)
+    observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs.shape[1],), dtype=np.float32)
+
+    return build_trajectories(
+        observations=obs,
+        next_observations=next_obs,
+        actions=arrays["actions"],
+        rewards=arrays["rewards"],
+        terminations=terminations,
+        truncations=truncations,
+        episode_starts=episode_starts,
+        observation_space=observation_space,
+        action_space=action_space,
+        where=where,
+        source=where,
+    )
+
+
+def _check_npz_fields(arrays: dict[str, np.ndarray], where: str) -> None:
+    """Every required array is there, every array numeric, every per-step one not a scalar."""
     for key in NPZ_REQUIRED:
         if key not in arrays:
             raise DatasetError(
@@ -375,11 +417,17 @@ def load_npz(path: str | os.PathLike[str]) -> Trajectories:
                 f"{where}: field {key!r} is a scalar; expected one row per step (N, ...)"
             )
 
-    obs = arrays["observations"]
-    obs = obs.reshape(obs.shape[0], -1) if obs.ndim != 2 else obs
-    n = arrays["rewards"].shape[0]
-    if n == 0:
-        raise DatasetError(f"{where}: the dataset has no steps")
+
+def _as_rows(arr: np.ndarray) -> np.ndarray:
+    """(N, ...) observations as (N, d)."""
+    return arr.reshape(arr.shape[0], -1) if arr.ndim != 2 else arr
+
+
+def _npz_episodes(
+    arrays: dict[str, np.ndarray], n: int, where: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``terminations``, ``truncations`` (the last step flagged truncated if no flag ends the
+    data) and the episode offsets their flags give."""
     for key in ("rewards", "terminations", "truncations"):
         if arrays[key].shape[1:] not in ((), (1,)):  # before reshape(-1) hides a 2nd column
             raise DatasetError(
@@ -388,25 +436,19 @@ def load_npz(path: str | os.PathLike[str]) -> Trajectories:
             )
     terminations = arrays["terminations"].reshape(-1)
     truncations = arrays["truncations"].reshape(-1).copy()
-    if terminations.shape[0] == n and truncations.shape[0] == n:
-        ends = (terminations != 0) | (truncations != 0)
-        if not ends[-1]:
-            truncations[-1] = 1  # an unfinished last episode is cut by the end of the data
-            ends[-1] = True
-        episode_starts = np.concatenate(([0], np.flatnonzero(ends) + 1))
-    else:
-        episode_starts = np.array([0, n])  # length mismatch: build_trajectories names it
+    if terminations.shape[0] != n or truncations.shape[0] != n:
+        # a length mismatch: build_trajectories names it
+        return terminations, truncations, np.array([0, n])
+    ends = (terminations != 0) | (truncations != 0)
+    if not ends[-1]:
+        truncations[-1] = 1  # an unfinished last episode is cut by the end of the data
+        ends[-1] = True
+    return terminations, truncations, np.concatenate(([0], np.flatnonzero(ends) + 1))
 
-    if "next_observations" in arrays:
-        next_obs = arrays["next_observations"]
-        next_obs = next_obs.reshape(next_obs.shape[0], -1) if next_obs.ndim != 2 else next_obs
-    elif obs.shape[0] == n:
-        next_obs = np.concatenate([obs[1:], obs[-1:]])
-        last = episode_starts[1:] - 1
-        next_obs[last] = obs[last]
-    else:
-        next_obs = obs
 
+def _npz_action_space(arrays: dict[str, np.ndarray], where: str) -> gym.Space:
+    """Discrete for integer actions (``num_actions``, else the largest action + 1), else a Box
+    within ``action_low`` / ``action_high``; a field of the other kind of space is refused."""
     actions = arrays["actions"]
     if actions.dtype.kind in "biu":
         for key in ("action_low", "action_high"):
@@ -420,38 +462,22 @@ def load_npz(path: str | os.PathLike[str]) -> Trajectories:
             num_actions = _num_actions(arrays["num_actions"], largest, where)
         else:
             num_actions = largest + 1
-        action_space: gym.Space = gym.spaces.Discrete(max(num_actions, 1))
-    else:
-        if "num_actions" in arrays:
-            raise DatasetError(
-                f"{where}: field 'num_actions' is given but 'actions' are floats (a continuous "
-                "space); store integer actions for a discrete space, or drop num_actions"
-            )
-        width = int(np.prod(actions.shape[1:])) if actions.ndim > 1 else 1
-        low = _action_bound(arrays, "action_low", -np.inf, width, where)
-        high = _action_bound(arrays, "action_high", np.inf, width, where)
-        if (low > high).any():
-            col = int(np.flatnonzero(low > high)[0])
-            raise DatasetError(
-                f"{where}: field 'action_low' is above 'action_high' at column {col} "
-                f"({low[col]} > {high[col]})"
-            )
-        action_space = gym.spaces.Box(low=low, high=high, dtype=np.float32)
-    observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs.shape[1],), dtype=np.float32)
-
-    return build_trajectories(
-        observations=obs,
-        next_observations=next_obs,
-        actions=actions,
-        rewards=arrays["rewards"],
-        terminations=terminations,
-        truncations=truncations,
-        episode_starts=episode_starts,
-        observation_space=observation_space,
-        action_space=action_space,
-        where=where,
-        source=where,
-    )
+        return gym.spaces.Discrete(max(num_actions, 1))
+    if "num_actions" in arrays:
+        raise DatasetError(
+            f"{where}: field 'num_actions' is given but 'actions' are floats (a continuous "
+            "space); store integer actions for a discrete space, or drop num_actions"
+        )
+    width = int(np.prod(actions.shape[1:])) if actions.ndim > 1 else 1
+    low = _action_bound(arrays, "action_low", -np.inf, width, where)
+    high = _action_bound(arrays, "action_high", np.inf, width, where)
+    if (low > high).any():
+        col = int(np.flatnonzero(low > high)[0])
+        raise DatasetError(
+            f"{where}: field 'action_low' is above 'action_high' at column {col} "
+            f"({low[col]} > {high[col]})"
+        )
+    return gym.spaces.Box(low=low, high=high, dtype=np.float32)
 
 
 def _read_npz(p: Path, where: str) -> dict[str, np.ndarray]:

@@ -345,39 +345,8 @@ def build_trajectories(
         "terminations": terminations,
         "truncations": truncations,
     }
-    for name, arr in fields.items():
-        _numeric(arr, f"{where}: {name}")
-        if arr.ndim == 0:
-            raise DatasetError(
-                f"{where}: field {name!r} is a scalar; expected one row per step (N, ...)"
-            )
-    n = rewards.shape[0]
-    if n == 0:
-        raise DatasetError(f"{where}: the dataset has no steps")
-    for name, arr in fields.items():
-        if arr.shape[0] != n:
-            raise DatasetError(
-                f"{where}: field {name!r} has {arr.shape[0]} rows but 'rewards' has {n}; "
-                "all per-step arrays must have the same length"
-            )
-    for name in ("rewards", "terminations", "truncations"):
-        if fields[name].shape not in ((n,), (n, 1)):
-            raise DatasetError(
-                f"{where}: field {name!r} has shape {fields[name].shape}; expected ({n},), one "
-                "value per step"
-            )
-    obs_width = int(np.prod(observations.shape[1:]))
-    if obs_width == 0:
-        raise DatasetError(
-            f"{where}: field 'observations' has shape {observations.shape}: an observation needs "
-            "at least one dimension"
-        )
-    next_width = int(np.prod(next_observations.shape[1:]))
-    if next_width != obs_width:
-        raise DatasetError(
-            f"{where}: field 'next_observations' has {next_width} columns but 'observations' "
-            f"has {obs_width}; they must have the same width"
-        )
+    n = _check_step_counts(fields, where)
+    obs_width = _observation_width(observations, next_observations, where)
     observations = _float32(observations.reshape(n, obs_width), "observations", where, n)
     next_observations = _float32(
         next_observations.reshape(n, obs_width), "next_observations", where, n
@@ -387,53 +356,8 @@ def build_trajectories(
         arr = fields[name]
         if arr.dtype != np.bool_ and not np.isin(arr, (0, 1)).all():
             raise DatasetError(f"{where}: field {name!r} must hold only 0/1 (or booleans)")
-    episode_starts = np.asarray(episode_starts, dtype=np.int64)
-    lengths = np.diff(episode_starts)
-    if (lengths <= 0).any():
-        bad = int(np.flatnonzero(lengths <= 0)[0])
-        raise DatasetError(f"{where}: episode {bad} has length 0; every episode needs a step")
-    if episode_starts[0] != 0 or episode_starts[-1] != n:
-        raise DatasetError(f"{where}: episode offsets do not cover the {n} steps")
-
-    if isinstance(action_space, gym.spaces.Discrete):
-        acts = actions.reshape(n, -1)
-        if acts.shape[1] != 1:
-            raise DatasetError(f"{where}: discrete 'actions' must be one integer per step")
-        if not np.isfinite(acts).all() or (acts != np.round(acts)).any():
-            raise DatasetError(f"{where}: discrete 'actions' must be integers")
-        actions = acts[:, 0].astype(np.int64) - int(action_space.start)
-        if actions.min() < 0 or actions.max() >= action_space.n:
-            raise DatasetError(
-                f"{where}: field 'actions' has values outside the action space "
-                f"Discrete({action_space.n})"
-            )
-        check_discrete_size(
-            int(action_space.n), int(actions.max()), f"{where}: the action space {action_space}"
-        )
-    elif isinstance(action_space, gym.spaces.Box):
-        width = int(np.prod(action_space.shape))
-        if width == 0 or int(np.prod(actions.shape[1:])) == 0:
-            raise DatasetError(
-                f"{where}: field 'actions' has shape {actions.shape} (action space "
-                f"{action_space}): an action needs at least one dimension"
-            )
-        actions = actions.reshape(n, -1)
-        if actions.shape[1] != width:
-            raise DatasetError(
-                f"{where}: 'actions' have {actions.shape[1]} columns; the action space "
-                f"{action_space} has {width}"
-            )
-        actions = _float32(actions, "actions", where, n)
-        low = np.broadcast_to(action_space.low.reshape(-1), actions.shape[1:])
-        high = np.broadcast_to(action_space.high.reshape(-1), actions.shape[1:])
-        tol = 1e-5 * np.maximum(1.0, np.abs(np.where(np.isfinite(high), high, 0)))
-        if (actions < low - tol).any() or (actions > high + tol).any():
-            raise DatasetError(
-                f"{where}: field 'actions' has values outside the action space "
-                f"[{action_space.low.min()}, {action_space.high.max()}]"
-            )
-    else:
-        raise DatasetError(f"{where}: action space {action_space} is not supported")
+    episode_starts = _episode_offsets(episode_starts, n, where)
+    actions = _checked_actions(actions, action_space, n, where)
 
     if obs_layout is None:
         obs_layout, _ = flatten_observation_space(observation_space)
@@ -450,3 +374,119 @@ def build_trajectories(
         obs_layout=obs_layout,
         **metadata,
     )
+
+
+def _check_step_counts(fields: dict[str, np.ndarray], where: str) -> int:
+    """The number of steps N, once every per-step field is numeric with N rows, and the
+    one-value fields hold one value per step."""
+    for name, arr in fields.items():
+        _numeric(arr, f"{where}: {name}")
+        if arr.ndim == 0:
+            raise DatasetError(
+                f"{where}: field {name!r} is a scalar; expected one row per step (N, ...)"
+            )
+    n = fields["rewards"].shape[0]
+    if n == 0:
+        raise DatasetError(f"{where}: the dataset has no steps")
+    for name, arr in fields.items():
+        if arr.shape[0] != n:
+            raise DatasetError(
+                f"{where}: field {name!r} has {arr.shape[0]} rows but 'rewards' has {n}; "
+                "all per-step arrays must have the same length"
+            )
+    for name in ("rewards", "terminations", "truncations"):
+        if fields[name].shape not in ((n,), (n, 1)):
+            raise DatasetError(
+                f"{where}: field {name!r} has shape {fields[name].shape}; expected ({n},), one "
+                "value per step"
+            )
+    return n
+
+
+def _observation_width(observations: np.ndarray, next_observations: np.ndarray, where: str) -> int:
+    """Columns of a flattened observation: at least one, the same for s_t and s_{t+1}."""
+    obs_width = int(np.prod(observations.shape[1:]))
+    if obs_width == 0:
+        raise DatasetError(
+            f"{where}: field 'observations' has shape {observations.shape}: an observation needs "
+            "at least one dimension"
+        )
+    next_width = int(np.prod(next_observations.shape[1:]))
+    if next_width != obs_width:
+        raise DatasetError(
+            f"{where}: field 'next_observations' has {next_width} columns but 'observations' "
+            f"has {obs_width}; they must have the same width"
+        )
+    return obs_width
+
+
+def _episode_offsets(episode_starts: np.ndarray, n: int, where: str) -> np.ndarray:
+    """``episode_starts`` as int64, refused unless its episodes are non-empty and tile 0..n."""
+    episode_starts = np.asarray(episode_starts, dtype=np.int64)
+    lengths = np.diff(episode_starts)
+    if (lengths <= 0).any():
+        bad = int(np.flatnonzero(lengths <= 0)[0])
+        raise DatasetError(f"{where}: episode {bad} has length 0; every episode needs a step")
+    if episode_starts[0] != 0 or episode_starts[-1] != n:
+        raise DatasetError(f"{where}: episode offsets do not cover the {n} steps")
+    return episode_starts
+
+
+def _checked_actions(
+    actions: np.ndarray, action_space: gym.Space, n: int, where: str
+) -> np.ndarray:
+    """The actions in the store's form, refused unless they fit ``action_space``."""
+    if isinstance(action_space, gym.spaces.Discrete):
+        return _discrete_actions(actions, action_space, n, where)
+    if isinstance(action_space, gym.spaces.Box):
+        return _box_actions(actions, action_space, n, where)
+    raise DatasetError(f"{where}: action space {action_space} is not supported")
+
+
+def _discrete_actions(
+    actions: np.ndarray, action_space: gym.spaces.Discrete, n: int, where: str
+) -> np.ndarray:
+    """(n,) int64 action indices, 0-based whatever the space's ``start``."""
+    acts = actions.reshape(n, -1)
+    if acts.shape[1] != 1:
+        raise DatasetError(f"{where}: discrete 'actions' must be one integer per step")
+    if not np.isfinite(acts).all() or (acts != np.round(acts)).any():
+        raise DatasetError(f"{where}: discrete 'actions' must be integers")
+    actions = acts[:, 0].astype(np.int64) - int(action_space.start)
+    if actions.min() < 0 or actions.max() >= action_space.n:
+        raise DatasetError(
+            f"{where}: field 'actions' has values outside the action space "
+            f"Discrete({action_space.n})"
+        )
+    check_discrete_size(
+        int(action_space.n), int(actions.max()), f"{where}: the action space {action_space}"
+    )
+    return actions
+
+
+def _box_actions(
+    actions: np.ndarray, action_space: gym.spaces.Box, n: int, where: str
+) -> np.ndarray:
+    """(n, width) float32 actions inside the space's bounds, give or take 1e-5 relative."""
+    width = int(np.prod(action_space.shape))
+    if width == 0 or int(np.prod(actions.shape[1:])) == 0:
+        raise DatasetError(
+            f"{where}: field 'actions' has shape {actions.shape} (action space "
+            f"{action_space}): an action needs at least one dimension"
+        )
+    actions = actions.reshape(n, -1)
+    if actions.shape[1] != width:
+        raise DatasetError(
+            f"{where}: 'actions' have {actions.shape[1]} columns; the action space "
+            f"{action_space} has {width}"
+        )
+    actions = _float32(actions, "actions", where, n)
+    low = np.broadcast_to(action_space.low.reshape(-1), actions.shape[1:])
+    high = np.broadcast_to(action_space.high.reshape(-1), actions.shape[1:])
+    tol = 1e-5 * np.maximum(1.0, np.abs(np.where(np.isfinite(high), high, 0)))
+    if (actions < low - tol).any() or (actions > high + tol).any():
+        raise DatasetError(
+            f"{where}: field 'actions' has values outside the action space "
+            f"[{action_space.low.min()}, {action_space.high.max()}]"
+        )
+    return actions

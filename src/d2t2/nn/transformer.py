@@ -31,7 +31,7 @@ of Mistral / Transformer-XL). Before the window fills (``t < K``), and for ``n_l
 every step, both are identical (tested). Callers that
 need DT's exact semantics recompute the window with ``forward`` (cheap for small ``K``, and
 batched over environments: the evaluation engine's default ``"window"`` mode for deeper
-models, :mod:`d2t2.evaluation.modes`); callers that want O(window) per step use the cache.
+models, :mod:`d2t2.actors.modes`); callers that want O(window) per step use the cache.
 """
 
 from __future__ import annotations

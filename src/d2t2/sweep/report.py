@@ -226,6 +226,7 @@ def write_results(
 
 
 def plot_tables(spec: SweepSpec, tables: list[Table], path: Path) -> None:
+    # matplotlib only when a report is drawn: loading a sweep does not import it.
     from matplotlib.figure import Figure
 
     figure = Figure(figsize=(4.2 * len(tables), 3.2), layout="constrained")

@@ -18,8 +18,11 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from d2t2.config import config_root, load_experiment
+from d2t2.config.load import RENAMED, describe_error, read_yaml
 from d2t2.config.schema import Dimension, SweepConfig
 from d2t2.errors import ConfigError
+from d2t2.evaluation.metrics import is_metric
 
 
 @dataclass(frozen=True)
@@ -86,8 +89,6 @@ class SweepSpec:
 
 def sweeps_root() -> Path:
     """``sweeps/`` beside ``conf/`` (where a bare sweep name is looked up)."""
-    from d2t2.config import config_root
-
     return config_root().parent / "sweeps"
 
 
@@ -103,9 +104,6 @@ def resolve_sweep_path(path_or_name: str | Path) -> Path:
 
 def load_sweep(path_or_name: str | Path) -> SweepSpec:
     """Read and check a sweep file; every error is one :class:`ConfigError` line."""
-    from d2t2.config.load import RENAMED, describe_error, read_yaml
-    from d2t2.evaluation.metrics import is_metric
-
     path = resolve_sweep_path(path_or_name)
     where = str(path)
     raw = read_yaml(path)
@@ -171,8 +169,6 @@ def check_points(spec: SweepSpec) -> None:
     """Compose the experiment at the points a trial can take (every value of every key, or every
     point when there are few), so an unknown key or a bad value fails now, not inside Ray. The
     schemas' range checks (e.g. heads that do not divide a width) run on every point."""
-    from d2t2.config import load_experiment
-
     base = {**spec.fixed, "seed": spec.seeds[0]}
     try:
         load_experiment(spec.experiment, base)

@@ -153,6 +153,39 @@ def run_sweep(
     started = time.monotonic()
     experiment_dir = ray_dir(spec)
     state_file = sweep_dir(spec) / "state.json"
+    state = _previous_state(spec, experiment_dir, state_file, resume, fresh)
+    tracking.check_reachable()  # before Ray and before any trial
+    if resume:
+        parent_run_id = state["parent_run_id"]
+        tracking.reopen_run(parent_run_id)
+        elapsed_before = float(state.get("elapsed_s", 0.0))
+    else:
+        parent_run_id = tracking.start_sweep_run(spec.name, _sweep_settings(spec), spec.text)
+        elapsed_before = 0.0
+        state = {"parent_run_id": parent_run_id, "digest": spec.digest, "path": str(spec.path)}
+        atomic_write_json(state_file, state)
+
+    rows, interrupted = _run_trials(
+        spec, experiment_dir, parent_run_id, resume, address, max_concurrent, echo
+    )
+    elapsed = elapsed_before + time.monotonic() - started
+    state["elapsed_s"] = elapsed
+    atomic_write_json(state_file, state)
+    markdown, files = write_results(spec, rows, sweep_dir(spec), elapsed)
+    tracking.finish_sweep_run(
+        parent_run_id,
+        _sweep_summary(spec, rows, elapsed),
+        list(files.values()),
+        "KILLED" if interrupted else "FINISHED",
+    )
+    return SweepOutcome(spec, rows, markdown, files, parent_run_id, elapsed, interrupted)
+
+
+def _previous_state(
+    spec: SweepSpec, experiment_dir: Path, state_file: Path, resume: bool, fresh: bool
+) -> dict[str, Any] | None:
+    """The state a ``resume`` continues, refused if missing or for another sweep file; else
+    None, after ``fresh`` clears an earlier run (a sweep that already ran needs one of them)."""
     if resume and fresh:
         raise ConfigError("--resume continues a sweep and --fresh starts it over: pick one")
     if resume:
@@ -163,7 +196,8 @@ def run_sweep(
             raise ConfigError(
                 f"{spec.path} changed since sweep {spec.name!r} started; rerun it with --fresh"
             )
-    elif experiment_dir.exists() or state_file.exists():
+        return state
+    if experiment_dir.exists() or state_file.exists():
         if not fresh:
             raise ConfigError(
                 f"sweep {spec.name!r} already ran (results in {experiment_dir}); pass --resume to "
@@ -171,30 +205,37 @@ def run_sweep(
             )
         shutil.rmtree(experiment_dir, ignore_errors=True)
         shutil.rmtree(sweep_dir(spec), ignore_errors=True)
-    tracking.check_reachable()  # before Ray and before any trial
+    return None
 
-    if resume:
-        parent_run_id = state["parent_run_id"]
-        tracking.reopen_run(parent_run_id)
-        elapsed_before = float(state.get("elapsed_s", 0.0))
-    else:
-        settings = {
-            "experiment": spec.experiment,
-            "design": spec.design,
-            "seeds": list(spec.seeds),
-            "metric": spec.metric,
-            "mode": spec.mode,
-            "smoke": spec.smoke,
-            "space": {d.key: list(d.values) or [d.kind, d.low, d.high] for d in spec.space},
-            **{f"fixed.{k}": v for k, v in spec.fixed.items()},
-        }
-        parent_run_id = tracking.start_sweep_run(spec.name, settings, spec.text)
-        elapsed_before = 0.0
-        state = {"parent_run_id": parent_run_id, "digest": spec.digest, "path": str(spec.path)}
-        atomic_write_json(state_file, state)
+
+def _sweep_settings(spec: SweepSpec) -> dict[str, Any]:
+    """What the sweep's parent MLflow run records as its parameters."""
+    return {
+        "experiment": spec.experiment,
+        "design": spec.design,
+        "seeds": list(spec.seeds),
+        "metric": spec.metric,
+        "mode": spec.mode,
+        "smoke": spec.smoke,
+        "space": {d.key: list(d.values) or [d.kind, d.low, d.high] for d in spec.space},
+        **{f"fixed.{k}": v for k, v in spec.fixed.items()},
+    }
+
+
+def _run_trials(
+    spec: SweepSpec,
+    experiment_dir: Path,
+    parent_run_id: str,
+    resume: bool,
+    address: str | None,
+    max_concurrent: int | None,
+    echo: Callable[[str], None],
+) -> tuple[list[dict[str, Any]], bool]:
+    """Every trial's row, and whether the sweep stopped before all of them finished. Whatever
+    interrupts Tune closes the parent run as KILLED before it propagates."""
+    from d2t2 import tracking
 
     owns_ray = _start_ray(address)
-    interrupted = False
     try:
         grid = _fit(spec, experiment_dir, parent_run_id, resume, max_concurrent, echo)
         rows = _rows(spec, grid)
@@ -210,10 +251,11 @@ def run_sweep(
             import ray
 
             ray.shutdown()
-    elapsed = elapsed_before + time.monotonic() - started
-    state["elapsed_s"] = elapsed
-    atomic_write_json(state_file, state)
-    markdown, files = write_results(spec, rows, sweep_dir(spec), elapsed)
+    return rows, interrupted
+
+
+def _sweep_summary(spec: SweepSpec, rows: list[dict[str, Any]], elapsed: float) -> dict:
+    """The parent run's final metrics: trial counts, elapsed time and the best point's score."""
     finished = [r for r in rows if r["status"] == "TERMINATED"]
     summary = {"trials": float(len(rows)), "trials_finished": float(len(finished))}
     summary["trials_failed"] = float(sum(r["status"] == "ERROR" for r in rows))
@@ -221,10 +263,7 @@ def run_sweep(
     best = best_point(spec, rows)
     if best is not None:
         summary[f"best_{spec.metric}"] = best[1]
-    tracking.finish_sweep_run(
-        parent_run_id, summary, list(files.values()), "KILLED" if interrupted else "FINISHED"
-    )
-    return SweepOutcome(spec, rows, markdown, files, parent_run_id, elapsed, interrupted)
+    return summary
 
 
 def _start_ray(address: str | None) -> bool:

@@ -41,6 +41,8 @@ from d2t2.tracking.session import (
     start_run,
 )
 
+# mlflow is imported inside the functions: importing d2t2.tracking stays cheap.
+
 
 @dataclass(frozen=True)
 class EvaluationRun:

@@ -13,12 +13,16 @@ import contextlib
 import json
 import os
 import shutil
+import socket
 import tempfile
 import time
+import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from d2t2.errors import ModelError, TrackingError
 from d2t2.tracking.session import (
@@ -32,6 +36,9 @@ from d2t2.tracking.session import (
     process_gone,
     session,
 )
+
+# mlflow, yaml, d2t2.bundle (omegaconf) and d2t2.serving (torch) are imported inside the
+# functions that use them: importing d2t2.tracking stays cheap.
 
 MODEL_NAME_IN_RUN = "policy"
 #: What MLflow stores as the model's code ("models from code"): never a pickled object.
@@ -81,8 +88,8 @@ def register_bundle(client, run_id: str, result: Any, manifest: dict, name: str)
     new version of ``name`` (created, tagged as d2t2's, if new) with one registry call."""
     import mlflow
 
+    from d2t2.bundle import BUNDLE_FORMAT, PICKLE_SUFFIXES
     from d2t2.serving import bundle_spaces
-    from d2t2.serving.bundle import BUNDLE_FORMAT, PICKLE_SUFFIXES
 
     with _quiet_mlflow(), mlflow_temp_folder():
         info = mlflow.pyfunc.log_model(
@@ -135,7 +142,6 @@ PREDICT_HELP = (
 
 
 def _signature(spaces):
-    import numpy as np
     from mlflow.models import ModelSignature
     from mlflow.types import ColSpec, DataType, Schema, TensorSpec
     from mlflow.types.schema import Array
@@ -170,8 +176,6 @@ def _logged_files(client, model_id: str, path: str | None = None) -> list[str]:
 def _quiet_mlflow() -> Iterator[None]:
     """No progress bars, and none of MLflow's advice on type hints and input examples: the
     signature is given explicitly (see :func:`_signature`)."""
-    import warnings
-
     saved = os.environ.get("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR")
     os.environ["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"] = "false"
     try:
@@ -325,7 +329,7 @@ def fetch_model(model_uri: str, destination: Path) -> Path:
     import mlflow
     import yaml
 
-    from d2t2.serving.bundle import BUNDLE_FORMAT, PICKLE_SUFFIXES, read_manifest
+    from d2t2.bundle import BUNDLE_FORMAT, PICKLE_SUFFIXES, read_manifest
 
     s = session()  # the fluent download reads the global tracking and registry URIs
     ref = model_uri
@@ -398,8 +402,6 @@ def temp_root() -> Path:
 
 
 def _remove_dead_roots(base: Path, namespace: str) -> None:
-    import socket
-
     for folder in base.glob(f"{_TEMP_PREFIX}{namespace}-*-*"):
         pid = folder.name.removeprefix(f"{_TEMP_PREFIX}{namespace}-").split("-")[0]
         # Same host and namespace by construction (the name says so): only the pid is left.

@@ -31,6 +31,9 @@ from d2t2.tracking.session import (
     start_run,
 )
 
+# mlflow, lightning, matplotlib and yaml are imported inside the functions that use them:
+# importing d2t2.tracking stays cheap.
+
 #: The MLflow API's limits: 100 params per batch, 6000 characters per param value.
 PARAMS_PER_BATCH = 100
 MAX_PARAM_LENGTH = 6000

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import os
 import re
 import socket
@@ -30,7 +31,11 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from d2t2 import __version__
 from d2t2.errors import D2T2Error, TrackingError
+from d2t2.home import file_lock
+
+# mlflow (and requests) are imported inside the functions: importing d2t2.tracking stays cheap.
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TRAINING_EXPERIMENT = "d2t2"
@@ -233,8 +238,6 @@ _OPENED_SQLITE: set[str] = set()
 
 
 def _make_client(uri: str):
-    import logging
-
     from mlflow.tracking import MlflowClient
 
     # A new sqlite store announces its schema migration at INFO on every process start.
@@ -242,7 +245,6 @@ def _make_client(uri: str):
         logging.getLogger(name).setLevel(logging.WARNING)
     if not uri.startswith("sqlite:///") or uri in _OPENED_SQLITE:
         return MlflowClient(tracking_uri=uri, registry_uri=uri)
-    from d2t2.home import file_lock
 
     # Two processes opening a new sqlite store at once both run its schema migration and one
     # fails ("Online migration expected to match one row"): open it one at a time, once.
@@ -284,8 +286,6 @@ def _experiment_id(client, uri: str, name: str) -> str:
 @functools.cache
 def code_version() -> dict[str, str]:
     """Tags naming the code: d2t2's version and, from a git checkout, the commit."""
-    from d2t2 import __version__
-
     tags = {"d2t2.version": __version__}
     try:
         out = subprocess.run(

@@ -85,7 +85,7 @@ def finish_sweep_run(
     error: str | None = None,
 ) -> None:
     """Log the sweep's summary metrics and result files (under ``results/``), then end it."""
-    from mlflow.entities import Metric
+    from mlflow.entities import Metric  # mlflow on use: importing d2t2.tracking stays cheap
 
     with session().call(f"finishing the sweep run {run_id}") as client:
         now = int(time.time() * 1000)

@@ -1,0 +1,5 @@
+import sys
+
+from d2t2.cli import main
+
+sys.exit(main())
