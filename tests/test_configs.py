@@ -168,6 +168,10 @@ def test_params_the_data_or_the_method_decide_are_refused(override):
         ("data.val_fraction=1", "data.val_fraction"),
         ("evaluation.episodes=0", "evaluation.episodes"),
         ("registered_model_name=../evil", "registered_model_name"),
+        ("seed=99999999999999999999", "seed"),  # beyond numpy's 32-bit seeds
+        ("evaluation.seed=4294967296", "evaluation.seed"),
+        # DDP would rerun the command in a child that waits on the parent's stage lock
+        ("stages.policy.trainer.devices=2", "trainer.devices"),
     ],
 )
 def test_values_out_of_range_are_one_line_before_anything_runs(override, key):

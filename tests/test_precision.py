@@ -8,6 +8,7 @@ import torch
 
 import d2t2.hardware as hardware
 from d2t2.bundle import load_bundle
+from d2t2.errors import ConfigError
 from d2t2.evaluation import evaluate_bundle
 from d2t2.pipeline import run_pipeline
 from d2t2.pipeline.run import resolve_config
@@ -56,8 +57,6 @@ def test_auto_trains_a_narrow_transformer_in_fp32_on_a_cpu_and_bf16_can_still_be
 
 
 def test_an_unknown_precision_is_refused():
-    from d2t2.errors import ConfigError
-
     with pytest.raises(ConfigError, match="precision"):
         resolve_config("gambling-bc", {"precision": "fp8"})
 
@@ -94,3 +93,11 @@ def test_a_stage_trained_in_bf16_reaches_the_fp32_loss_and_its_bundle_evaluates_
     monkeypatch.setattr(hardware, "native_bf16", lambda accelerator="auto": False)
     elsewhere = evaluate_bundle(bf16.bundle_path, **kw)
     assert here.episodes == elsewhere.episodes and here.metrics == elsewhere.metrics
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
+def test_an_accelerator_the_machine_lacks_is_one_line_before_training():
+    with pytest.raises(ConfigError, match="stages.policy.trainer.accelerator: 'gpu' asked for"):
+        resolve_config("frozenlake-bc", ["stages.policy.trainer.accelerator=gpu"])
+    with pytest.raises(ConfigError, match="must be one of auto, cpu"):
+        resolve_config("frozenlake-bc", ["stages.value.trainer.accelerator=tpu"])

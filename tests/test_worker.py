@@ -20,6 +20,7 @@ from mlflow.tracking import MlflowClient
 
 from d2t2 import tracking, worker
 from d2t2.cli import main
+from d2t2.errors import TrackingError
 from d2t2.worker import run_worker
 from tests.mlflow_server import on_the_server
 
@@ -292,6 +293,11 @@ def test_an_alias_is_fixed_at_start_and_promote_best_moves_it(
     assert tracking.get_alias(MODEL, "champion") == "2"
     run_worker(all_versions=True, promote_best="champion", metric="-return_mean", echo=print)
     assert tracking.get_alias(MODEL, "champion") == "1"
+
+
+def test_an_alias_no_model_has_is_one_line_not_silence(registered):
+    with pytest.raises(TrackingError, match="no registered d2t2 model has an alias 'nope'"):
+        run_worker(alias="nope", echo=lambda line: None)
 
 
 # --- many workers against a real server -------------------------------------------------------

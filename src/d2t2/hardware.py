@@ -43,6 +43,19 @@ def resolve_precision(setting: str, accelerator: str = "auto") -> Precision:
     return setting  # type: ignore[return-value]
 
 
+def accelerator_problem(accelerator: str) -> str | None:
+    """Why this machine cannot train on ``accelerator`` (a Trainer's setting), else None."""
+    import torch
+
+    if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        return f"{accelerator!r} asked for, but torch sees no CUDA device here; use auto or cpu"
+    if accelerator == "mps" and not torch.backends.mps.is_available():
+        return "'mps' asked for, but this machine has no Apple GPU; use auto or cpu"
+    if accelerator not in ("auto", "cpu", "gpu", "cuda", "mps"):
+        return f"must be one of auto, cpu, gpu, cuda, mps, got {accelerator!r}"
+    return None
+
+
 def bf16_pays(width: int, accelerator: str = "auto") -> bool:
     """Whether ``auto``'s bf16 pays for a transformer ``width`` wide: always on a CUDA GPU,
     from :data:`CPU_BF16_MIN_WIDTH` on a CPU."""
@@ -55,6 +68,7 @@ def bf16_pays(width: int, accelerator: str = "auto") -> bool:
 
 __all__ = [
     "CPU_BF16_MIN_WIDTH",
+    "accelerator_problem",
     "PRECISION_SETTINGS",
     "TRAINER_PRECISION",
     "bf16_pays",

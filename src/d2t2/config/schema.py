@@ -78,8 +78,8 @@ class DataConfig:
             out["source"] = "needs a 'source' (dataset id or .npz) or a 'recipe'"
         if self.episodes is not None and self.episodes < 1:
             out["episodes"] = f"must be >= 1, got {self.episodes}"
-        if self.seed < 0:
-            out["seed"] = f"must be >= 0, got {self.seed}"
+        if seed_problem(self.seed):
+            out["seed"] = seed_problem(self.seed)
         if self.context_length < 1:
             out["context_length"] = f"must be >= 1, got {self.context_length}"
         if self.batch_size < 1:
@@ -91,6 +91,16 @@ class DataConfig:
         if self.batches_per_epoch < 1:
             out["batches_per_epoch"] = f"must be >= 1, got {self.batches_per_epoch}"
         return out
+
+
+#: numpy's and Lightning's seeds are 32-bit unsigned
+MAX_SEED = 2**32 - 1
+
+
+def seed_problem(seed: int) -> str | None:
+    if not 0 <= seed <= MAX_SEED:
+        return f"must be in [0, {MAX_SEED}], got {seed}"
+    return None
 
 
 @dataclass
@@ -117,6 +127,14 @@ class TrainerConfig:
             out["precision"] = f"must be one of {PRECISIONS}, got {self.precision!r}"
         if self.log_every_n_steps < 1:
             out["log_every_n_steps"] = f"must be >= 1, got {self.log_every_n_steps}"
+        if self.devices != 1:
+            # a second device makes Lightning start DDP workers that rerun the whole command
+            # and wait on the stage lock the first process holds
+            out["devices"] = (
+                f"d2t2 run trains each stage on one device, got {self.devices!r}; train one "
+                "stage on several with `d2t2 fit --config STAGE_DIR/fit.yaml --trainer.devices N`"
+                ", or run trials in parallel with `d2t2 sweep --address` on a Ray cluster"
+            )
         return out
 
 
@@ -152,8 +170,8 @@ class EvaluationConfig:
             out["episodes"] = f"must be >= 1, got {self.episodes}"
         if self.num_envs < 1:
             out["num_envs"] = f"must be >= 1, got {self.num_envs}"
-        if self.seed < 0:
-            out["seed"] = f"must be >= 0, got {self.seed}"
+        if seed_problem(self.seed):
+            out["seed"] = seed_problem(self.seed)
         if not all(_number(x) for x in self.rtg_targets):
             out["rtg_targets"] = "must be finite numbers"
         return out
@@ -246,8 +264,8 @@ class ExperimentConfig:
         out: dict[str, str] = {}
         if self.precision not in ("auto", "bf16", "fp32"):
             out["precision"] = f"must be one of auto, bf16, fp32, got {self.precision!r}"
-        if self.seed < 0:
-            out["seed"] = f"must be >= 0, got {self.seed}"
+        if seed_problem(self.seed):
+            out["seed"] = seed_problem(self.seed)
         if not 0.0 < self.steering_gamma <= 1.0:
             out["steering_gamma"] = f"must be in (0, 1], got {self.steering_gamma}"
         if self.torch_threads < 1:
@@ -411,6 +429,8 @@ class SweepConfig:
             out["centre"] = "only applies to design: one-factor"
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
             out["seeds"] = "must be a non-empty list of distinct integers >= 0"
+        elif max(self.seeds) > MAX_SEED:
+            out["seeds"] = seed_problem(max(self.seeds))
         if self.num_samples < 1:
             out["num_samples"] = f"must be >= 1, got {self.num_samples}"
         if self.mode not in ("max", "min"):

@@ -26,6 +26,7 @@ from typing import Any
 
 from d2t2.config.load import load_experiment, parse_overrides
 from d2t2.config.schema import ExperimentConfig, TrainerConfig
+from d2t2.errors import ConfigError
 from d2t2.home import d2t2_home, file_lock, inside
 from d2t2.methods import Method, get_method
 from d2t2.pipeline.context import RunContext
@@ -110,13 +111,21 @@ def apply_precision(cfg: ExperimentConfig) -> ExperimentConfig:
     but the default keeps it. The resolved values enter the stage keys and the logged config."""
     import inspect
 
-    from d2t2.hardware import TRAINER_PRECISION, bf16_pays, resolve_precision
+    from d2t2.hardware import (
+        TRAINER_PRECISION,
+        accelerator_problem,
+        bf16_pays,
+        resolve_precision,
+    )
     from d2t2.stages import STAGES
 
     default = TrainerConfig().precision
     automatic = cfg.precision == "auto"
     cfg.precision = resolve_precision(cfg.precision)
-    for stage in cfg.stages.values():
+    for name, stage in cfg.stages.items():
+        problem = accelerator_problem(stage.trainer.accelerator)
+        if problem:
+            raise ConfigError(f"stages.{name}.trainer.accelerator: {problem}")
         if stage.trainer.precision != default:
             continue
         stage_cls = STAGES.get(stage.kind)

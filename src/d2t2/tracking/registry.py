@@ -266,6 +266,8 @@ def resolve_versions(
             )
             chosen = versions if all_versions else versions[-1:]
             refs.extend(VersionRef(name, str(v)) for v in chosen)
+    if alias is not None and not refs:
+        raise TrackingError(f"no registered d2t2 model has an alias {alias!r}")
     return refs
 
 
