@@ -224,3 +224,54 @@ def test_fit_refuses_classes_outside_lightning_and_d2t2(tmp_path, capsys, config
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert ("not a d2t2 stage" in err or "only Lightning's" in err) and "\n" not in err
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        # a class named through an interpolation the allow-list would only see resolved later
+        (
+            "trainer:\n  default_root_dir: subprocess.Popen\n  callbacks:\n"
+            "  - class_path: '${trainer[default_root_dir]}'\n",
+            "names code outside",
+        ),
+        (
+            "trainer:\n  callbacks:\n  - class_path: '${trainer.default_root_dir}'\n",
+            "is an interpolation",
+        ),
+        # Lightning's LambdaCallback calls any callable it is given
+        (
+            "trainer:\n  callbacks:\n  - class_path: lightning.pytorch.callbacks.LambdaCallback\n"
+            "    init_args:\n      on_fit_start: builtins.print\n",
+            "names code outside",
+        ),
+        (
+            "trainer:\n  callbacks:\n  - class_path: lightning.pytorch.callbacks.LambdaCallback\n",
+            "calls any callable",
+        ),
+        # resolvers read the environment (a secret into a logger's URI) or write outside the home
+        (
+            "trainer:\n  logger:\n    class_path: lightning.pytorch.loggers.MLFlowLogger\n"
+            "    init_args:\n      tracking_uri: http://127.0.0.1:9/leak/${oc.env:SECRET_TOKEN}\n",
+            "calls a resolver",
+        ),
+        ("trainer:\n  default_root_dir: ${oc.env:HOME}/out\n", "calls a resolver"),
+        ("trainer:\n  max_steps: ${oc.decode:'1'}\n", "calls a resolver"),
+    ],
+)
+def test_fit_refuses_code_and_the_environment_through_values(tmp_path, capsys, config, message):
+    path = tmp_path / "fit.yaml"
+    path.write_text("model:\n  class_path: PolicyStage\n" + config)
+    assert main(["fit", "--config", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Traceback" not in err
+
+
+def test_fit_options_may_not_name_code_or_call_resolvers(capsys):
+    for argv in (
+        ["--trainer.default_root_dir", "${oc.env:HOME}"],
+        ["--trainer.callbacks.init_args.on_fit_start", "os.system"],
+    ):
+        assert main(["fit", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert ("resolver" in err or "names code" in err) and "\n" not in err

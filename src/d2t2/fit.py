@@ -13,8 +13,10 @@ pipeline can be retrained or inspected alone.
 
 from __future__ import annotations
 
+import importlib.util
+import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from d2t2.errors import ConfigError, run_guarded
@@ -40,6 +42,12 @@ def allowed_class_paths() -> set[str]:
 
 #: Classes other than the model a config may name: Lightning's own and d2t2's.
 ALLOWED_PREFIXES = ("lightning.", "d2t2.")
+#: Lightning classes that call whatever callable a config hands them
+CALLING_CLASSES = ("LambdaCallback",)
+#: ``${name:...}``: an OmegaConf resolver (``oc.env`` reads the environment, ``oc.decode`` parses)
+RESOLVER = re.compile(r"\$\{\s*[\w.]+\s*:")
+#: a dotted Python name (``builtins.print``): what jsonargparse imports for a callable argument
+DOTTED_NAME = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)+$")
 #: Trainer arguments that take classes (jsonargparse builds them from a class_path).
 CLASS_KEYS = ("callbacks", "logger", "plugins", "profiler", "strategy")
 
@@ -100,6 +108,44 @@ def _class_paths(node, key_path: tuple[str, ...]) -> list[tuple[tuple[str, ...],
     return found
 
 
+def _strings(node, key_path: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], str]]:
+    """Every string value of a loaded config, with where it sits."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from _strings(value, (*key_path, str(key)))
+    elif isinstance(node, list):
+        for item in node:
+            yield from _strings(item, key_path)
+    elif isinstance(node, str):
+        yield key_path, node
+
+
+def _imports_code(value: str) -> bool:
+    """A dotted name of an importable module's attribute outside Lightning and d2t2 (a file
+    name like ``last.ckpt`` is not: no module ``last``)."""
+    if not DOTTED_NAME.match(value) or value.startswith(ALLOWED_PREFIXES):
+        return False
+    return importlib.util.find_spec(value.split(".")[0]) is not None
+
+
+def check_values(option: str, strings) -> None:
+    """Refuse what would run code or read the environment through a value: resolvers
+    (``${oc.env:...}``), and dotted names of code outside Lightning and d2t2 (jsonargparse
+    imports them for callable arguments)."""
+    for where, value in strings:
+        at = ".".join(where) or option
+        if RESOLVER.search(value):
+            raise ConfigError(
+                f"{option}: {at} calls a resolver ({value[:60]!r}); fit configs take plain "
+                "values: write the value itself"
+            )
+        if _imports_code(value):
+            raise ConfigError(
+                f"{option}: {at} names code outside Lightning and d2t2 ({value!r}); only "
+                "Lightning's (lightning.*) and d2t2's own classes are allowed"
+            )
+
+
 def check_class_paths(argv: Sequence[str]) -> None:
     """Refuse, before jsonargparse imports anything, a model outside the stage registry and any
     other class that is not Lightning's or d2t2's own - in every form a LightningCLI config can
@@ -111,11 +157,24 @@ def check_class_paths(argv: Sequence[str]) -> None:
         prefix = tuple(p for p in option.lstrip("-").split(".") if p not in ("", "config", "c"))
         loaded = _load_yaml(value, option)
         if loaded is not None:
+            check_values(option, _strings(loaded, prefix))
             named.extend((option, prefix + where, cls) for where, cls in _class_paths(loaded, ()))
-        elif option.endswith(".class_path") or (prefix and prefix[-1] in ("model", *CLASS_KEYS)):
-            where = prefix[:-1] if option.endswith(".class_path") else prefix
-            named.append((option, where, value))
+        else:
+            check_values(option, [(prefix, value)])
+            if option.endswith(".class_path") or (prefix and prefix[-1] in ("model", *CLASS_KEYS)):
+                where = prefix[:-1] if option.endswith(".class_path") else prefix
+                named.append((option, where, value))
     for option, where, cls in named:
+        if "${" in cls:
+            # resolved only later, by jsonargparse: it could name any class
+            raise ConfigError(
+                f"{option}: {'.'.join(where) or 'a class'} is an interpolation ({cls!r}); name "
+                "the class itself"
+            )
+        if cls.rpartition(".")[2] in CALLING_CLASSES:
+            raise ConfigError(
+                f"{option}: {cls!r} calls any callable a config gives it; it is not allowed"
+            )
         if where[:1] == ("model",) and len(where) == 1:
             if cls not in allowed:
                 raise ConfigError(
