@@ -209,8 +209,18 @@ def _minari_2d_rewards(tmp_path):
     return "test/rewards2d-v0"
 
 
+def _folder_npz(tmp_path):
+    (tmp_path / "folder.npz").mkdir()
+    return str(tmp_path / "folder.npz")
+
+
 CASES = {
     "missing file": (lambda t: str(t / "nope.npz"), ["nope.npz", "no such file"]),
+    "a folder named .npz": (_folder_npz, ["folder.npz", "not a regular file"]),
+    "uint64 action beyond int64": (
+        lambda t: npz_with(t, actions=np.array([0, 1, 0, 1, 0, 1, 2**63 + 5], np.uint64)),
+        ["bad.npz", "'actions'", "64-bit"],
+    ),
     "malformed minari id": (lambda t: "not a dataset id!", ["not a dataset id", "Minari"]),
     "unknown minari id": (
         lambda t: "nobody/nothing-v0",

@@ -21,6 +21,7 @@ from d2t2.data.windows import gather_windows
 from d2t2.envs import FROZENLAKE_ID, GAMBLING_ID, TAILGATE_ID
 from d2t2.envs.frozenlake import optimal_success_probability
 from d2t2.envs.tasks import task_of
+from d2t2.errors import ModelError
 from d2t2.evaluation import evaluate_bundle, write_results
 from d2t2.evaluation.metrics import compute_metrics
 from d2t2.evaluation.rollout import (
@@ -542,3 +543,35 @@ def test_cli_evaluate_resolves_mlflow_uris_through_tracking(frozenlake_d2t2n, mo
     assert (
         json.loads(capsys.readouterr().out.splitlines()[-1])["model"] == "models:/frozenlake@prod"
     )
+
+
+def _tampered_copy(bundle, tmp_path, edit):
+    import shutil
+
+    copy = tmp_path / "tampered"
+    shutil.copytree(bundle, copy)
+    edit(copy)
+    return copy
+
+
+def test_a_manifest_size_beyond_its_weights_is_refused_before_allocating(tailgate_dt, tmp_path):
+    def huge_horizon(folder):
+        manifest = json.loads((folder / "manifest.json").read_text())
+        manifest["modules"]["policy"]["hparams"]["max_timestep"] = 40_000_000  # ~5 GB of fp32
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+
+    with pytest.raises(ModelError, match=r"do not match the manifest's sizes .*40000000"):
+        load_bundle(_tampered_copy(tailgate_dt, tmp_path, huge_horizon))
+
+
+def test_non_finite_weights_are_refused_at_load(tailgate_dt, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    def poison(folder):
+        state = load_file(folder / "policy.safetensors")
+        name = next(k for k, t in state.items() if t.is_floating_point())
+        state[name] = state[name].clone().fill_(float("nan"))
+        save_file(state, folder / "policy.safetensors")
+
+    with pytest.raises(ModelError, match="non-finite weights"):
+        load_bundle(_tampered_copy(tailgate_dt, tmp_path, poison))

@@ -88,7 +88,15 @@ def test_a_truncated_cache_file_is_recomputed_with_one_warning(
     assert third.stages[stage].cached
 
 
-def test_a_truncated_checkpoint_starts_the_stage_over(tmp_path, caplog, monkeypatch):
+def _foreign_zip(path: Path) -> None:
+    import zipfile
+
+    with zipfile.ZipFile(path, "w") as archive:  # a zip, but not what torch.save writes
+        archive.writestr("notes.txt", "not a checkpoint")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "foreign zip"])
+def test_a_truncated_checkpoint_starts_the_stage_over(tmp_path, caplog, monkeypatch, damage):
     from d2t2.stages import PolicyStage
 
     original = PolicyStage.training_step
@@ -105,7 +113,10 @@ def test_a_truncated_checkpoint_starts_the_stage_over(tmp_path, caplog, monkeypa
     with pytest.raises(RuntimeError, match="simulated kill"):
         run_pipeline("gambling-bc", overrides, home=tmp_path, **RUN)
     [directory] = [p for p in (tmp_path / "stages" / "policy").iterdir() if p.is_dir()]
-    _truncate(directory / "checkpoints" / "last.ckpt", keep=0.5)
+    if damage == "truncated":
+        _truncate(directory / "checkpoints" / "last.ckpt", keep=0.5)
+    else:
+        _foreign_zip(directory / "checkpoints" / "last.ckpt")
     monkeypatch.setattr(PolicyStage, "training_step", original)
     with caplog.at_level("WARNING", logger="d2t2"):
         result = run_pipeline("gambling-bc", overrides, home=tmp_path, **RUN)

@@ -119,3 +119,11 @@ def test_the_name_check_sees_code_and_skips_comments_and_docstrings():
     # f-strings are one STRING token before Python 3.12, several tokens from 3.12 on
     hits = [token for _, token in _named_tasks(code)]
     assert len(hits) == 2 and hits[0] == '"PointMaze"' and "tailgate" in hits[1]
+
+
+def test_a_window_or_a_huge_kwarg_is_one_short_line():
+    with pytest.raises(ConfigError, match="render_mode 'human' opens windows"):
+        make_env_fn(TAILGATE_ID, {"render_mode": "human"}, None)
+    with pytest.raises(ConfigError) as err:
+        make_env_fn(FROZENLAKE_ID, {"desc": ["SFFG" * 1000] * 1000}, None)
+    assert len(str(err.value)) < 1000 and "\n" not in str(err.value)

@@ -230,27 +230,54 @@ def load_bundle(path: str | os.PathLike[str], map_location: str = "cpu") -> Bund
             )
         except ConfigError as err:
             raise ModelError(str(err)) from None
+        weights = folder / entry["weights"]
+        # the manifest's sizes are checked against the file's before anything is allocated
+        _check_shapes(weights, _shapes_of(STAGES[kind], hparams, f"{folder / MANIFEST}: {name}"))
+        module = STAGES[kind](**hparams)
         try:
-            module = STAGES[kind](**hparams)
-        except (TypeError, ValueError) as err:
-            raise ModelError(
-                f"{folder / MANIFEST}: modules.{name}: cannot build a {kind} stage ({err})"
-            ) from None
-        try:
-            state = load_file(folder / entry["weights"], device=map_location)
+            state = load_file(weights, device=map_location)
         except (SafetensorError, OSError, ValueError) as err:
-            raise ModelError(
-                f"{folder / entry['weights']}: not a readable safetensors file ({err})"
-            ) from None
-        missing, unexpected = module.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ModelError(
-                f"{folder / entry['weights']}: weights do not match a {kind} stage "
-                f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
-            )
+            raise ModelError(f"{weights}: not a readable safetensors file ({err})") from None
+        bad = [k for k, t in state.items() if t.is_floating_point() and not t.isfinite().all()]
+        if bad:
+            raise ModelError(f"{weights}: non-finite weights (NaN or inf) in {bad[:3]}")
+        module.load_state_dict(state)
         module.eval()
         modules[name] = module
     return Bundle(path=folder, manifest=manifest, modules=modules, legacy_actor=legacy_actor)
+
+
+def _shapes_of(stage_cls, hparams: dict[str, Any], where: str) -> dict[str, tuple[int, ...]]:
+    """The state-dict shapes a stage built from ``hparams`` has, built on torch's meta device
+    (no memory): a manifest's sizes cost nothing until they are known to fit its weights."""
+    import torch
+
+    try:
+        with torch.device("meta"):
+            module = stage_cls(**hparams)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ModelError(f"{where}: cannot build a {stage_cls.__name__} ({err})") from None
+    return {k: tuple(v.shape) for k, v in module.state_dict().items()}
+
+
+def _check_shapes(weights: Path, expected: dict[str, tuple[int, ...]]) -> None:
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ModelError(f"{weights}: not a readable safetensors file ({err})") from None
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    if missing or unexpected:
+        raise ModelError(
+            f"{weights}: weights do not match the manifest's stage "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
+    wrong = [f"{k} {found[k]} != {expected[k]}" for k in expected if found[k] != expected[k]]
+    if wrong:
+        raise ModelError(f"{weights}: weights do not match the manifest's sizes ({wrong[0]})")
 
 
 def _jsonable(value: Any) -> Any:

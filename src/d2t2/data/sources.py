@@ -458,6 +458,11 @@ def _npz_action_space(arrays: dict[str, np.ndarray], where: str) -> gym.Space:
                     "space); store float actions for a continuous space, or drop the bounds"
                 )
         largest = int(actions.max()) if actions.size else 0
+        if largest >= np.iinfo(np.int64).max:
+            raise DatasetError(
+                f"{where}: field 'actions' holds {largest}, beyond a 64-bit action index; "
+                "discrete actions are 0..n-1"
+            )
         if "num_actions" in arrays:
             num_actions = _num_actions(arrays["num_actions"], largest, where)
         else:
@@ -483,7 +488,8 @@ def _npz_action_space(arrays: dict[str, np.ndarray], where: str) -> gym.Space:
 def _read_npz(p: Path, where: str) -> dict[str, np.ndarray]:
     """Every member of the archive as an array; one DatasetError line for anything else."""
     if not p.is_file():
-        raise DatasetError(f"{where}: no such file")
+        what = "no such file" if not p.exists() else "not a regular file (a folder or a device)"
+        raise DatasetError(f"{where}: {what}")
     if p.stat().st_size == 0:
         raise DatasetError(f"{where}: the file is empty (0 bytes)")
     try:

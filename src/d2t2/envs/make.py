@@ -53,11 +53,24 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
         return gym.make(env_id, **kwargs)
 
 
+def _short(value: Any, limit: int = 300) -> str:
+    """``str(value)`` cut to ``limit`` characters: an error stays one readable line even for a
+    kwarg of megabytes."""
+    text = str(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def make_env_fn(
     env_id: str, kwargs: dict[str, Any], max_episode_steps: int | None
 ) -> Callable[[], gym.Env]:
     """A factory for one (sub-)environment; raises :class:`ConfigError` now, not in a worker."""
     ensure_registered(env_id)
+    if kwargs.get("render_mode") == "human":
+        # a window per sub-environment: fails on a headless machine, and nothing here renders
+        raise ConfigError(
+            f"environment {env_id!r}: render_mode 'human' opens windows; d2t2 runs envs "
+            "headless (drop render_mode, or use 'rgb_array')"
+        )
     extra = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
 
     def make() -> gym.Env:
@@ -68,7 +81,9 @@ def make_env_fn(
     try:
         make().close()
     except (TypeError, ValueError, gym.error.Error) as err:
-        raise ConfigError(f"cannot make environment {env_id!r} with {kwargs}: {err}") from None
+        raise ConfigError(
+            f"cannot make environment {env_id!r} with {_short(kwargs)}: {_short(err)}"
+        ) from None
     return make
 
 

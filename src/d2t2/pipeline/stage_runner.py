@@ -192,13 +192,20 @@ def _cached_labels(path: Path, compute) -> dict[str, np.ndarray]:
 
 
 def _resumable(checkpoint: Path) -> bool:
-    """A readable checkpoint (torch's zip format with its central directory intact); a
-    truncated one is moved aside so training starts over instead of failing."""
+    """A readable checkpoint (torch's zip format with its central directory intact and the
+    pickle torch writes in it); a truncated or foreign one is moved aside so training starts
+    over instead of failing on every rerun."""
     if not checkpoint.is_file():
         return False
     if zipfile.is_zipfile(checkpoint):
-        return True
-    log.warning("d2t2: checkpoint %s is truncated; training this stage from the start", checkpoint)
+        with zipfile.ZipFile(checkpoint) as archive:
+            if any(n.endswith("/data.pkl") or n == "data.pkl" for n in archive.namelist()):
+                return True
+    log.warning(
+        "d2t2: checkpoint %s is truncated or not a torch checkpoint; training this stage from "
+        "the start",
+        checkpoint,
+    )
     checkpoint.replace(checkpoint.with_suffix(".ckpt.broken"))
     return False
 
