@@ -18,7 +18,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 #: Lower layers never import higher ones (same layer is fine). Follow one dataset upwards.
 LAYERS = [
-    ("d2t2.errors", "d2t2.home", "d2t2.methods", "d2t2.hardware"),
+    ("d2t2.errors", "d2t2.home", "d2t2.methods", "d2t2.hardware", "d2t2.memory"),
     ("d2t2.nn", "d2t2.envs", "d2t2.data"),
     ("d2t2.collect", "d2t2.conditioning"),
     ("d2t2.stages",),

@@ -30,6 +30,7 @@ from d2t2.data.trajectories import (
 )
 from d2t2.errors import DatasetError
 from d2t2.home import file_lock
+from d2t2.memory import over_budget
 
 #: Minari's id grammar: an optional namespace (>= 2 characters, may nest), a name of letters,
 #: digits, ``_`` and ``-``, and a version: ``mujoco/hopper/medium-v0``. No dots.
@@ -506,6 +507,7 @@ def _read_npz(p: Path, where: str) -> dict[str, np.ndarray]:
         )
     arrays: dict[str, np.ndarray] = {}
     with loaded as npz:
+        _check_declared_sizes(npz, where)
         for key in npz.files:
             try:
                 value = npz[key]
@@ -531,6 +533,32 @@ def _read_npz(p: Path, where: str) -> dict[str, np.ndarray]:
                 )
             arrays[key] = value
     return arrays
+
+
+def _declared_bytes(npz, key: str) -> int:
+    """The bytes member ``key`` of an open ``NpzFile`` declares in its .npy header (0 where it
+    is no .npy array: the member's own read reports that)."""
+    try:
+        with npz.zip.open(f"{key}.npy") as f:
+            version = np.lib.format.read_magic(f)
+            read = (
+                np.lib.format.read_array_header_1_0
+                if version == (1, 0)
+                else np.lib.format.read_array_header_2_0
+            )
+            shape, _, dtype = read(f)
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error):
+        return 0
+    return int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+
+
+def _check_declared_sizes(npz, where: str) -> None:
+    """Refuse, before decompressing anything, an archive whose headers declare more than the
+    memory budget (a 10 MB file can declare 20 GiB of zeros)."""
+    declared = {f"field {key!r}": _declared_bytes(npz, key) for key in npz.files}
+    problem = over_budget(declared)
+    if problem:
+        raise DatasetError(f"{where}: loading it {problem}")
 
 
 def _first_line(err: BaseException) -> str:

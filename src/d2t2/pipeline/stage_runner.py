@@ -22,6 +22,7 @@ import numpy as np
 
 from d2t2.config.load import to_dict
 from d2t2.config.schema import ExperimentConfig, TrainerConfig
+from d2t2.errors import ConfigError
 from d2t2.home import (
     atomic_path,
     atomic_savez,
@@ -30,11 +31,14 @@ from d2t2.home import (
     config_hash,
     inside,
 )
+from d2t2.memory import over_budget
 from d2t2.methods import Method
 from d2t2.pipeline.context import RunContext
 from d2t2.stages.common import DataFacts
 
 log = logging.getLogger("d2t2")
+#: The stage params that size its memory, named when it does not fit (d2t2.memory).
+SIZE_KEYS = ("n_embd", "n_layer", "n_head", "hidden_dim", "context_length", "max_timestep")
 #: The data settings that shape a stage's batches (the window length is a stage param).
 LOADER_KEYS = ("batch_size", "val_fraction", "sampling", "batches_per_epoch")
 
@@ -110,13 +114,19 @@ def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePla
     params, trainer_steps = stage_params(name, cfg, data.facts, run.method, upstream)
     key = stage_key(name, params, cfg, data.digest, labels_digest(data.dm.trajectories))
     stage_cls = STAGES[cfg.stages[name].kind]
+    batch_size = stage_batch_size(name, cfg)
+    problem = over_budget(stage_cls.memory_estimate(params, batch_size))
+    if problem:
+        sizes = {k: params[k] for k in SIZE_KEYS if k in params}
+        shown = ", ".join(f"{k} {v}" for k, v in {**sizes, "batch_size": batch_size}.items())
+        raise ConfigError(f"stage {name} ({shown}) {problem}")
     return StagePlan(
         name,
         stage_cls,
         params,
         trainer_steps,
         cfg.stages[name].trainer,
-        stage_batch_size(name, cfg),
+        batch_size,
         inside(run.home, "stages", name, key),
         {setting: getattr(cfg, setting) for setting in stage_cls.label_settings},
     )

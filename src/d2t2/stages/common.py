@@ -241,6 +241,22 @@ class StageModule(L.LightningModule):
             out["n_head"] = f"must divide n_embd={n_embd}, got {n_head}"
         return out
 
+    @classmethod
+    def memory_estimate(cls, params: Mapping[str, Any], batch_size: int) -> dict[str, float]:
+        """The largest allocations of training this stage on batches of ``batch_size``, in
+        bytes (d2t2.memory checks them before training): the weights, their gradients and
+        Adam's two moments, four fp32 copies of the parameters counted on torch's meta device
+        (nothing allocated), and each layer's outputs for the batch with their gradients."""
+        with torch.device("meta"):
+            module = cls(**params)
+        count = sum(p.numel() for p in module.parameters())
+        # every layer's output, kept for the backward pass and matched by its gradient
+        widths = sum(m.out_features for m in module.modules() if isinstance(m, torch.nn.Linear))
+        return {
+            "parameters, gradients and Adam state": 16.0 * count,
+            "activations": 16.0 * float(batch_size) * (widths + 4 * int(params["obs_dim"])),
+        }
+
     @property
     def reads(self) -> tuple[str, ...]:
         """The label columns this stage's batches must carry."""
@@ -378,6 +394,34 @@ class TransformerStage(StageModule):
             **super().params_from_data(facts, method, upstream),
             "context_length": facts.context_length,
             "max_timestep": facts.max_timestep,
+        }
+
+    #: tokens per step of the trajectory (state; plus action and conditioning for the policy)
+    tokens_per_step: ClassVar[int] = 1
+
+    @classmethod
+    def memory_estimate(cls, params: Mapping[str, Any], batch_size: int) -> dict[str, float]:
+        """Counted, not built (a 10^5-layer config would take minutes even on the meta device):
+        ~12 d^2 weights per block plus the embeddings, four fp32 copies of them for training;
+        each block's saved activations, 68 bytes per token and channel in fp32 (Korthikanti et
+        al., 2022, eq. 2 at 4-byte floats), and its attention scores and band mask over the
+        L = K x tokens-per-step tokens of a window (20 bytes per head and token pair)."""
+        import inspect
+
+        defaults = {
+            k: v.default
+            for k, v in inspect.signature(cls.__init__).parameters.items()
+            if v.default is not inspect.Parameter.empty
+        }
+        hp = {**defaults, **params}
+        d, layers, heads = int(hp["n_embd"]), int(hp["n_layer"]), int(hp["n_head"])
+        tokens = float(hp["context_length"]) * cls.tokens_per_step
+        b = float(batch_size)
+        embeddings = (int(hp["max_timestep"]) + 4 * int(hp["obs_dim"]) + 64) * d
+        return {
+            "parameters, gradients and Adam state": 16.0 * (12.0 * layers * d * d + embeddings),
+            "activations": 68.0 * layers * b * tokens * d,
+            "attention scores and mask": (20.0 * heads * layers + 1.0) * b * tokens * tokens,
         }
 
     def build_transformer(

@@ -60,6 +60,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 class PolicyStage(TransformerStage):
     data_view = "windows"
+    tokens_per_step = 3  # (conditioning, state, action); fewer without a token: an upper bound
     derived_params = (
         *TransformerStage.derived_params,
         "action_dim",
