@@ -286,3 +286,32 @@ def test_fit_options_may_not_name_code_or_call_resolvers(capsys):
         assert main(["fit", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert ("resolver" in err or "names code" in err) and "\n" not in err
+
+
+@pytest.mark.parametrize(
+    ("error", "message"),
+    [
+        (PermissionError(13, "Permission denied", "/data/home/stages"), "permission denied"),
+        (OSError(28, "No space left on device", "/data/home/x.ckpt"), "no space left"),
+        (OSError(30, "Read-only file system", "/data/mlflow.db"), "read-only file system"),
+    ],
+)
+def test_the_machine_refusing_a_write_is_one_line(error, message, capsys):
+    from d2t2.errors import run_guarded
+
+    def fail():
+        raise error
+
+    assert run_guarded(fail) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and error.filename in err and "\n" not in err
+
+
+def test_other_os_errors_keep_their_traceback():
+    from d2t2.errors import run_guarded
+
+    def fail():
+        raise OSError(5, "Input/output error")
+
+    with pytest.raises(OSError):
+        run_guarded(fail)

@@ -1,5 +1,6 @@
 """Expected errors: the CLI prints them as one line and exits with code 2, no traceback."""
 
+import errno
 import sys
 
 
@@ -25,15 +26,44 @@ class TrackingError(D2T2Error):
     """The MLflow tracking server or registry cannot be reached or refused a request."""
 
 
+#: What the machine, not the project, refused: errno -> what to tell the user.
+MACHINE_ERRORS = {
+    errno.EACCES: "permission denied",
+    errno.EPERM: "permission denied",
+    errno.EROFS: "read-only file system",
+    errno.ENOSPC: "no space left on the device",
+    errno.EDQUOT: "disk quota exceeded",
+}
+
+
+def machine_error(err: OSError) -> str | None:
+    """One line for an OSError the user fixes on the machine (permissions, a full or read-only
+    disk); None for any other."""
+    what = MACHINE_ERRORS.get(err.errno)
+    if what is None:
+        return None
+    where = f": {err.filename}" if err.filename else ""
+    return (
+        f"{what}{where}; free space or fix the permissions, or point D2T2_HOME / "
+        "MINARI_DATASETS_PATH / MLFLOW_TRACKING_URI somewhere writable"
+    )
+
+
 def run_guarded(call) -> int:
     """Run ``call()`` (a command handler) and return its exit code; expected errors become one
-    line on stderr and their exit code (2), Ctrl-C 130. Anything else is a bug and keeps its
-    traceback."""
+    line on stderr and their exit code (2) - also a full disk or a permission the machine
+    refuses -, Ctrl-C 130. Anything else is a bug and keeps its traceback."""
     try:
         return call()
     except D2T2Error as err:
         print(f"d2t2: error: {err}", file=sys.stderr)
         return err.exit_code
+    except OSError as err:
+        message = machine_error(err)
+        if message is None:
+            raise
+        print(f"d2t2: error: {message}", file=sys.stderr)
+        return D2T2Error.exit_code
     except KeyboardInterrupt:
         print("d2t2: interrupted", file=sys.stderr)
         return 130
