@@ -232,6 +232,31 @@ def test_a_failed_registration_leaves_no_version_and_a_failed_run(trained_pipeli
     assert [r.info.status for r in runs] == ["FAILED"]
 
 
+def test_a_version_left_by_a_run_killed_after_registering_is_removed_next_time(
+    trained_pipeline, monkeypatch
+):
+    use_trained_cache(monkeypatch, trained_pipeline)
+    real = MlflowClient.create_model_version
+
+    def register_then_die(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        raise KeyboardInterrupt  # killed between registering and finishing the run
+
+    with monkeypatch.context() as patched:
+        patched.setattr(MlflowClient, "create_model_version", register_then_die)
+        with pytest.raises(KeyboardInterrupt):
+            tracking.log_pipeline(trained_pipeline.result)
+    client = client_for(tracking.tracking_uri())
+    [orphan] = client.search_model_versions("name = 'tailgate-d2t2'")
+    assert client.get_run(orphan.run_id).info.status == "FAILED"
+
+    tracked = tracking.log_pipeline(trained_pipeline.result)  # the rerun
+    versions = client.search_model_versions("name = 'tailgate-d2t2'")
+    assert [str(v.version) for v in versions] == [tracked.registered.version]
+    assert tracked.registered.version != str(orphan.version)
+    assert client.get_run(versions[0].run_id).info.status == "FINISHED"
+
+
 def test_a_file_store_uri_is_refused_clearly(monkeypatch):
     monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
     with pytest.raises(TrackingError, match="sqlite:///"):

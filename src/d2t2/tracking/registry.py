@@ -11,6 +11,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import json
+import logging
 import os
 import shutil
 import socket
@@ -26,6 +27,7 @@ import numpy as np
 
 from d2t2.errors import ModelError, TrackingError
 from d2t2.tracking.session import (
+    BUNDLE,
     EVALUATION_CONFIG,
     EXPERIMENT,
     MANAGED,
@@ -36,6 +38,8 @@ from d2t2.tracking.session import (
     process_gone,
     session,
 )
+
+log = logging.getLogger("d2t2")
 
 # mlflow, yaml, d2t2.bundle (omegaconf) and d2t2.serving (torch) are imported inside the
 # functions that use them: importing d2t2.tracking stays cheap.
@@ -113,8 +117,10 @@ def register_bundle(client, run_id: str, result: Any, manifest: dict, name: str)
             client.create_registered_model(
                 name, tags={MANAGED: "true"}, description="d2t2 policy (docs/tracking.md)"
             )
+    _remove_orphan_versions(client, name, str(result.bundle_path))
     tags = {
         EXPERIMENT: result.experiment,
+        BUNDLE: str(result.bundle_path),
         "d2t2.method": manifest["method"],
         "d2t2.env": manifest["env"]["id"],
         "d2t2.dataset.id": result.dataset_id,
@@ -132,6 +138,24 @@ def register_bundle(client, run_id: str, result: Any, manifest: dict, name: str)
         description=PREDICT_HELP,
     )
     return RegisteredVersion(name, str(version.version), run_id)
+
+
+def _remove_orphan_versions(client, name: str, bundle: str) -> list[str]:
+    """Delete the versions of ``bundle`` whose run FAILED: a run killed between registering
+    and finishing (marked FAILED by the next process, tracking.session.mark_orphans) left a
+    version nobody completed. The caller holds the home's export lock, under which no other
+    run registers this bundle. Returns the deleted versions."""
+    removed = []
+    for mv in client.search_model_versions(f"name = '{name}'"):
+        if mv.tags.get(BUNDLE) != bundle or not mv.run_id:
+            continue
+        if client.get_run(mv.run_id).info.status == "FAILED":
+            client.delete_model_version(name, mv.version)
+            log.warning(
+                "d2t2: removed version %s of %s: its run %s failed", mv.version, name, mv.run_id
+            )
+            removed.append(str(mv.version))
+    return removed
 
 
 PREDICT_HELP = (

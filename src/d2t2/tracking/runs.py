@@ -19,6 +19,7 @@ from typing import Any
 from d2t2.errors import TrackingError
 from d2t2.tracking.registry import RegisteredVersion, register_bundle
 from d2t2.tracking.session import (
+    BUNDLE,
     EXPERIMENT,
     FIT_EXPERIMENT,
     KIND,
@@ -224,7 +225,7 @@ def log_pipeline(result: Any, *, register: bool = True) -> PipelineTracking:
             "d2t2.method": plain["method"],
             "d2t2.dataset.id": result.dataset_id,
             "d2t2.dataset.digest": result.dataset_digest,
-            "d2t2.bundle": str(result.bundle_path),
+            BUNDLE: str(result.bundle_path),
         }
         for name, stage in result.stages.items():
             tags[f"d2t2.stage.{name}.cached"] = str(stage.cached).lower()

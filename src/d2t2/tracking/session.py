@@ -67,6 +67,7 @@ VERSION = "d2t2.version_of"  # an evaluation run's model version (d2t2.version =
 EVAL_HASH = "d2t2.eval_hash"
 ERROR = "d2t2.error"
 EVALUATION_CONFIG = "d2t2.evaluation_config"
+BUNDLE = "d2t2.bundle"  # the bundle folder a pipeline run exported (and a version holds)
 HOST = "d2t2.host"
 PID = "d2t2.pid"
 PID_NAMESPACE = "d2t2.pid_namespace"
