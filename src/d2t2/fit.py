@@ -109,9 +109,15 @@ def _class_paths(node, key_path: tuple[str, ...]) -> list[tuple[tuple[str, ...],
 
 
 def _strings(node, key_path: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], str]]:
-    """Every string value of a loaded config, with where it sits."""
+    """Every string value of a loaded config, with where it sits, but the class names
+    (``class_path`` and the class-taking trainer arguments: :func:`check_class_paths` checks
+    those against the allow-list)."""
     if isinstance(node, dict):
         for key, value in node.items():
+            if key == "class_path" or (key in CLASS_KEYS and isinstance(value, str)):
+                continue
+            if key in CLASS_KEYS and isinstance(value, list):  # class names, or their configs
+                value = [item for item in value if not isinstance(item, str)]
             yield from _strings(value, (*key_path, str(key)))
     elif isinstance(node, list):
         for item in node:
@@ -159,11 +165,11 @@ def check_class_paths(argv: Sequence[str]) -> None:
         if loaded is not None:
             check_values(option, _strings(loaded, prefix))
             named.extend((option, prefix + where, cls) for where, cls in _class_paths(loaded, ()))
+        elif option.endswith(".class_path") or (prefix and prefix[-1] in ("model", *CLASS_KEYS)):
+            where = prefix[:-1] if option.endswith(".class_path") else prefix
+            named.append((option, where, value))
         else:
             check_values(option, [(prefix, value)])
-            if option.endswith(".class_path") or (prefix and prefix[-1] in ("model", *CLASS_KEYS)):
-                where = prefix[:-1] if option.endswith(".class_path") else prefix
-                named.append((option, where, value))
     for option, where, cls in named:
         if "${" in cls:
             # resolved only later, by jsonargparse: it could name any class
