@@ -26,6 +26,12 @@ class TrackingError(D2T2Error):
     """The MLflow tracking server or registry cannot be reached or refused a request."""
 
 
+def first_line(err: BaseException) -> str:
+    """The first line of an error's message (its type where it has none): what a one-line
+    error quotes of an exception from a library."""
+    return str(err).splitlines()[0] if str(err) else type(err).__name__
+
+
 #: What the machine, not the project, refused: errno -> what to tell the user.
 MACHINE_ERRORS = {
     errno.EACCES: "permission denied",

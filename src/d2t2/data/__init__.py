@@ -4,7 +4,8 @@
 importing Lightning.
 """
 
-from d2t2.data.sources import load_minari, load_npz, load_trajectories, save_npz
+from d2t2.data.npz import load_npz, save_npz
+from d2t2.data.sources import load_minari, load_trajectories
 from d2t2.data.trajectories import Trajectories, build_trajectories
 from d2t2.data.windows import StepSampler, gather_transitions, gather_windows
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from d2t2.config.load import to_dict
 from d2t2.config.schema import ExperimentConfig, TrainerConfig
-from d2t2.errors import ConfigError
+from d2t2.errors import ConfigError, first_line
 from d2t2.home import (
     atomic_path,
     atomic_savez,
@@ -162,7 +162,7 @@ def _load(plan: StagePlan) -> StageResult | None:
         module = plan.stage_cls(**plan.params)
         module.load_state_dict(load_file(directory / "model.safetensors"))
     except (OSError, ValueError, RuntimeError, SafetensorError) as err:
-        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        reason = first_line(err)
         done.unlink(missing_ok=True)
         checkpoint = directory / "checkpoints" / "last.ckpt"
         if isinstance(err, RuntimeError) and checkpoint.is_file():
