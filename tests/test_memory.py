@@ -86,3 +86,21 @@ def test_an_npz_whose_headers_declare_too_much_is_refused_before_decompressing(
     assert main(["data", "info", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert "field 'observations'" in err and "beyond the limit" in err and "\n" not in err
+
+
+def test_a_minari_file_whose_headers_declare_too_much_is_refused_before_reading(capsys):
+    import os
+    from pathlib import Path
+
+    import h5py
+
+    from tests.factories import make_minari_dataset
+
+    make_minari_dataset("test/declares-v0", [3, 3])
+    data = Path(os.environ["MINARI_DATASETS_PATH"]) / "test/declares-v0/data/main_data.hdf5"
+    with h5py.File(data, "r+") as f:  # 40 GiB declared, nothing written: chunks stay unallocated
+        f["episode_0"].create_dataset("huge", shape=(10**10, 1), dtype="f4", chunks=(1024, 1))
+    assert data.stat().st_size < 10**7
+    assert main(["data", "info", "test/declares-v0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "beyond the limit" in err and "episode_0/huge" in err and "\n" not in err

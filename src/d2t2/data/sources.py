@@ -30,6 +30,7 @@ from d2t2.data.trajectories import (
 )
 from d2t2.errors import DatasetError, first_line
 from d2t2.home import file_lock
+from d2t2.memory import over_budget
 
 #: Minari's id grammar: an optional namespace (>= 2 characters, may nest), a name of letters,
 #: digits, ``_`` and ``-``, and a version: ``mujoco/hopper/medium-v0``. No dots.
@@ -217,6 +218,7 @@ def load_minari(dataset_id: str) -> Trajectories:
     if not (local_dir / "data" / "metadata.json").is_file():
         _download_minari(dataset_id)
     where = str(local_dir / "data" / "main_data.hdf5")
+    _check_declared_hdf5(Path(where))
     try:
         dataset = minari.load_dataset(dataset_id)
         episodes = list(dataset.iterate_episodes())
@@ -247,6 +249,31 @@ def load_minari(dataset_id: str) -> Trajectories:
         ref_min_score=_optional_float(metadata.get("ref_min_score")),
         ref_max_score=_optional_float(metadata.get("ref_max_score")),
     )
+
+
+def _check_declared_hdf5(path: Path) -> None:
+    """Refuse, before any array is read, an HDF5 file whose datasets declare more than the
+    memory budget (their shapes and types are in the file's headers); one that h5py cannot
+    open is left to Minari's own read, which reports it."""
+    import h5py  # Minari's storage: imported with it
+
+    declared: dict[str, float] = {}
+
+    def add(name: str, node) -> None:
+        if isinstance(node, h5py.Dataset):
+            declared[name] = float(node.size) * node.dtype.itemsize
+            # a dataset's size counts once, not once per episode shown
+
+    try:
+        with h5py.File(path, "r") as f:
+            f.visititems(add)
+    except (OSError, KeyError, ValueError):
+        return
+    total = {"its arrays": sum(declared.values())} if declared else {}
+    problem = over_budget(total)
+    if problem:
+        largest = max(declared, key=declared.get)
+        raise DatasetError(f"{path}: loading it {problem}; its largest array is {largest!r}")
 
 
 def _download_minari(dataset_id: str) -> None:
