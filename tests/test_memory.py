@@ -104,3 +104,12 @@ def test_a_minari_file_whose_headers_declare_too_much_is_refused_before_reading(
     assert main(["data", "info", "test/declares-v0"]) == 2
     err = capsys.readouterr().err.strip()
     assert "beyond the limit" in err and "episode_0/huge" in err and "\n" not in err
+
+
+def test_a_late_stage_too_big_is_refused_before_the_first_trains(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("D2T2_HOME", str(tmp_path))
+    # the policy comes after IQL, g_zeta and the VAE (whose latent_dim it reads)
+    assert main(["run", "gambling-d2t2", "--smoke", "stages.policy.params.n_embd=1000000"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "stage policy" in err and "beyond the limit" in err
+    assert not (tmp_path / "stages").exists()

@@ -30,7 +30,13 @@ from d2t2.errors import ConfigError
 from d2t2.home import d2t2_home, file_lock, inside
 from d2t2.methods import Method, get_method
 from d2t2.pipeline.context import RunContext
-from d2t2.pipeline.stage_runner import StagePlan, StageResult, plan_stage, run_stage
+from d2t2.pipeline.stage_runner import (
+    StagePlan,
+    StageResult,
+    check_every_stage_fits,
+    plan_stage,
+    run_stage,
+)
 
 #: What ``--smoke`` shrinks: a handful of steps per stage, a small dataset, two episodes of
 #: evaluation. Stage budgets are set per configured stage and the recipe's own costs by its
@@ -207,6 +213,7 @@ def train_stages(
 ) -> dict[str, StageResult]:
     """The method's stages in order, each trained or loaded from the cache, each attaching its
     label columns to the DataModule for the next."""
+    check_every_stage_fits(run)
     results: dict[str, StageResult] = {}
     dm = run.data.dm
     for name in run.method.stages:

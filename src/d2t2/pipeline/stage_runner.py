@@ -10,12 +10,14 @@ entry that fails to load is treated as missing: one warning line, then the stage
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -130,6 +132,22 @@ def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePla
         inside(run.home, "stages", name, key),
         {setting: getattr(cfg, setting) for setting in stage_cls.label_settings},
     )
+
+
+def check_every_stage_fits(run: RunContext) -> None:
+    """Plan every stage of the method before the first trains, so a stage too big for the
+    memory budget is refused before any training (:func:`plan_stage` checks each). A stage
+    that reads an earlier one's hyperparameters (the policy, the VAE's ``latent_dim``) sees
+    that stage's planned params in place of its module."""
+    planned: dict[str, Any] = {}
+    for name in run.method.stages:
+        plan = plan_stage(name, run, planned)
+        defaults = {
+            k: v.default
+            for k, v in inspect.signature(plan.stage_cls.__init__).parameters.items()
+            if v.default is not inspect.Parameter.empty
+        }
+        planned[name] = SimpleNamespace(hparams=SimpleNamespace(**{**defaults, **plan.params}))
 
 
 def run_stage(plan: StagePlan, dm, *, progress: bool, callbacks: Sequence[Any] = ()) -> StageResult:
@@ -330,6 +348,7 @@ __all__ = [
     "StagePlan",
     "StageResult",
     "build_trainer",
+    "check_every_stage_fits",
     "plan_stage",
     "run_stage",
     "stage_batch_size",
