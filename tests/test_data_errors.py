@@ -217,6 +217,8 @@ def _folder_npz(tmp_path):
 CASES = {
     "missing file": (lambda t: str(t / "nope.npz"), ["nope.npz", "no such file"]),
     "a folder named .npz": (_folder_npz, ["folder.npz", "not a regular file"]),
+    "a device": (lambda t: "/dev/zero", ["/dev/zero", "not a regular file"]),
+    "a folder": (lambda t: str(t), ["not a regular file"]),
     "uint64 action beyond int64": (
         lambda t: npz_with(t, actions=np.array([0, 1, 0, 1, 0, 1, 2**63 + 5], np.uint64)),
         ["bad.npz", "'actions'", "64-bit"],

@@ -153,7 +153,11 @@ def _npz_action_space(arrays: dict[str, np.ndarray], where: str) -> gym.Space:
 def _read_npz(p: Path, where: str) -> dict[str, np.ndarray]:
     """Every member of the archive as an array; one DatasetError line for anything else."""
     if not p.is_file():
-        what = "no such file" if not p.exists() else "not a regular file (a folder or a device)"
+        what = (
+            "no such file"
+            if not p.exists()
+            else "not a regular file (a folder, a device or a pipe)"
+        )
         raise DatasetError(f"{where}: {what}")
     if p.stat().st_size == 0:
         raise DatasetError(f"{where}: the file is empty (0 bytes)")

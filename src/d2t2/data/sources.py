@@ -42,6 +42,9 @@ def load_trajectories(source: str | os.PathLike[str]) -> Trajectories:
     text = os.fspath(source)
     if text.endswith(".npz") or Path(text).is_file():
         return load_npz(text)
+    # a path (Minari ids never start like one) that is no file: a folder, a device or a FIFO
+    if text.startswith(("/", "./", "../", "~")) and Path(text).expanduser().exists():
+        raise DatasetError(f"{text}: not a regular file (a folder, a device or a pipe)")
     return load_minari(text)
 
 
