@@ -315,3 +315,12 @@ def test_other_os_errors_keep_their_traceback():
 
     with pytest.raises(OSError):
         run_guarded(fail)
+
+
+def test_fit_values_that_name_files_are_not_taken_for_code():
+    from d2t2.fit import check_class_paths
+
+    # the stdlib has modules `test` and `random`: a dataset file so named is still a file
+    check_class_paths(["--data.source", "test.npz", "--ckpt_path", "random.ckpt"])
+    with pytest.raises(ConfigError, match="names code"):
+        check_class_paths(["--data.source", "test.loader"])

@@ -48,6 +48,26 @@ CALLING_CLASSES = ("LambdaCallback",)
 RESOLVER = re.compile(r"\$\{\s*[\w.]+\s*:")
 #: a dotted Python name (``builtins.print``): what jsonargparse imports for a callable argument
 DOTTED_NAME = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)+$")
+#: what a dotted value ending so names: a file, not code
+FILE_SUFFIXES = {
+    "npz",
+    "npy",
+    "ckpt",
+    "pt",
+    "pth",
+    "safetensors",
+    "yaml",
+    "yml",
+    "json",
+    "csv",
+    "txt",
+    "log",
+    "hdf5",
+    "h5",
+    "db",
+    "png",
+    "pkl",
+}
 #: Trainer arguments that take classes (jsonargparse builds them from a class_path).
 CLASS_KEYS = ("callbacks", "logger", "plugins", "profiler", "strategy")
 
@@ -127,9 +147,12 @@ def _strings(node, key_path: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, 
 
 
 def _imports_code(value: str) -> bool:
-    """A dotted name of an importable module's attribute outside Lightning and d2t2 (a file
-    name like ``last.ckpt`` is not: no module ``last``)."""
+    """A dotted name of an importable module's attribute outside Lightning and d2t2. A file
+    name is not (``test.npz``: the stdlib has a module ``test``, a dataset file has a data
+    suffix), nor a name whose first part no installed module has (``last.ckpt``)."""
     if not DOTTED_NAME.match(value) or value.startswith(ALLOWED_PREFIXES):
+        return False
+    if value.rpartition(".")[2].lower() in FILE_SUFFIXES or Path(value).exists():
         return False
     return importlib.util.find_spec(value.split(".")[0]) is not None
 
