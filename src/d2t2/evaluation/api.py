@@ -129,21 +129,32 @@ def evaluate_bundle(
     bundle = _load(bundle_or_path)
     resolved_id, kwargs, max_steps = _env_settings(bundle, env_id, env_kwargs)
     conditioning = _conditioning(bundle, rtg_target, rtg_grid)
-    config, settings = _engine_config(
-        bundle,
-        episodes,
-        num_envs,
-        int(seed),
-        (resolved_id, kwargs, max_steps),
-        conditioning,
-        mode,
-        actor,
-    )
+    resolved_mode = _resolved_mode(bundle, mode)
+    settings = _steering_settings(bundle, actor)
+    config = {
+        "engine": ENGINE_VERSION,
+        "episodes": episodes,
+        "num_envs": num_envs,
+        "seed": int(seed),
+        "env_id": resolved_id,
+        "env_kwargs": kwargs,
+        "max_episode_steps": max_steps,
+        "conditioning": conditioning,
+        "mode": resolved_mode,
+    }
+    if settings is not None:
+        config["actor"] = dataclasses.asdict(settings)
     make = make_env_fn(resolved_id, kwargs, max_steps)
     env = _probe(make, bundle, resolved_id)
     targets = config["conditioning"].get("targets", [None])
+
+    def new_actor(target):
+        from d2t2.actors import make_actor
+
+        return make_actor(bundle, num_envs, target, mode, settings)
+
     with _progress(progress, episodes * len(targets)) as advance:
-        runs = _roll_out(bundle, make, targets, config, env, mode, settings, advance)
+        runs = _roll_out(make, config, env, new_actor, advance)
     dataset = bundle.manifest.get("dataset") or {}
     scored = [
         (
@@ -162,31 +173,21 @@ def evaluate_bundle(
     return _result(bundle, config, scored, env.facts)
 
 
-def _engine_config(bundle, episodes, num_envs, seed, env, conditioning, mode, actor):
-    """The evaluation's config (what its hash covers) and the steering actor's settings (None
-    for the other methods)."""
-    from d2t2.actors import bundle_method, bundle_mode
+def _resolved_mode(bundle, mode: EvaluationMode) -> str | None:
+    from d2t2.actors import bundle_mode
 
-    resolved_mode = bundle_mode(bundle, mode)
+    return bundle_mode(bundle, mode)
+
+
+def _steering_settings(bundle, actor: Mapping[str, Any] | None):
+    """The steering actor's settings, the bundle's with ``actor`` over them; None for the
+    methods without one (which refuse ``actor``)."""
+    from d2t2.actors import bundle_method
+
     steering = bundle_method(bundle).actor == "steering"
     if actor and not steering:
         raise ConfigError(f"actor settings steer ours only; {bundle.method} has no steering actor")
-    resolved_id, kwargs, max_steps = env
-    config = {
-        "engine": ENGINE_VERSION,
-        "episodes": episodes,
-        "num_envs": num_envs,
-        "seed": seed,
-        "env_id": resolved_id,
-        "env_kwargs": kwargs,
-        "max_episode_steps": max_steps,
-        "conditioning": conditioning,
-        "mode": resolved_mode,
-    }
-    settings = bundle.actor.with_overrides(actor or {}) if steering else None
-    if settings is not None:
-        config["actor"] = dataclasses.asdict(settings)
-    return config, settings
+    return bundle.actor.with_overrides(actor or {}) if steering else None
 
 
 @dataclass
@@ -220,18 +221,18 @@ def _probe(make, bundle, env_id: str) -> _ProbedEnv:
         probe.close()
 
 
-def _roll_out(bundle, make, targets, config, env: _ProbedEnv, mode, settings, advance):
-    """``[(target, episode records)]``: every target on the same episode seeds."""
-    from d2t2.actors import make_actor
+def _roll_out(make, config, env: _ProbedEnv, new_actor, advance):
+    """``[(target, episode records)]``: every target of the conditioning, each with a fresh
+    ``new_actor(target)``, on the same episode seeds."""
     from d2t2.evaluation.rollout import make_vector_env, run_episodes
 
     runs = []
     envs = make_vector_env(make, config["num_envs"])
     try:
-        for target in targets:
+        for target in config["conditioning"].get("targets", [None]):
             records = run_episodes(
                 envs,
-                make_actor(bundle, config["num_envs"], target, mode, settings),
+                new_actor(target),
                 env.obs_adapter,
                 env.act_adapter,
                 episodes=config["episodes"],
