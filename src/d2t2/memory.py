@@ -22,7 +22,7 @@ GIB = 2**30
 
 
 def physical_memory() -> int:
-    """Bytes of physical memory (POSIX); None-free: 0 where the system does not say."""
+    """Bytes of physical memory (POSIX), 0 where the system does not say."""
     try:
         return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):

@@ -78,8 +78,8 @@ class DataConfig:
             out["source"] = "needs a 'source' (dataset id or .npz) or a 'recipe'"
         if self.episodes is not None and self.episodes < 1:
             out["episodes"] = f"must be >= 1, got {self.episodes}"
-        if seed_problem(self.seed):
-            out["seed"] = seed_problem(self.seed)
+        if problem := seed_problem(self.seed):
+            out["seed"] = problem
         if self.context_length < 1:
             out["context_length"] = f"must be >= 1, got {self.context_length}"
         if self.batch_size < 1:
@@ -170,8 +170,8 @@ class EvaluationConfig:
             out["episodes"] = f"must be >= 1, got {self.episodes}"
         if self.num_envs < 1:
             out["num_envs"] = f"must be >= 1, got {self.num_envs}"
-        if seed_problem(self.seed):
-            out["seed"] = seed_problem(self.seed)
+        if problem := seed_problem(self.seed):
+            out["seed"] = problem
         if not all(_number(x) for x in self.rtg_targets):
             out["rtg_targets"] = "must be finite numbers"
         return out
@@ -264,8 +264,8 @@ class ExperimentConfig:
         out: dict[str, str] = {}
         if self.precision not in ("auto", "bf16", "fp32"):
             out["precision"] = f"must be one of auto, bf16, fp32, got {self.precision!r}"
-        if seed_problem(self.seed):
-            out["seed"] = seed_problem(self.seed)
+        if problem := seed_problem(self.seed):
+            out["seed"] = problem
         if not 0.0 < self.steering_gamma <= 1.0:
             out["steering_gamma"] = f"must be in (0, 1], got {self.steering_gamma}"
         if self.torch_threads < 1:

@@ -122,6 +122,8 @@ def evaluate_bundle(
     sub-environments of its env (or ``env_id``), seeded from ``seed``; see docs/evaluation.md.
     ``actor`` overrides the steering actor's settings the bundle recorded (ours only: ``{name:
     value}`` of :class:`d2t2.config.ActorConfig`); nothing is retrained."""
+    from d2t2.actors import bundle_method, bundle_mode, make_actor
+
     if int(episodes) < 1 or int(num_envs) < 1:
         raise ConfigError(f"episodes and num_envs must be >= 1, got {episodes} and {num_envs}")
     episodes = int(episodes)
@@ -129,8 +131,8 @@ def evaluate_bundle(
     bundle = _load(bundle_or_path)
     resolved_id, kwargs, max_steps = _env_settings(bundle, env_id, env_kwargs)
     conditioning = _conditioning(bundle, rtg_target, rtg_grid)
-    resolved_mode = _resolved_mode(bundle, mode)
-    settings = _steering_settings(bundle, actor)
+    resolved_mode = bundle_mode(bundle, mode)
+    settings = _steering_settings(bundle, bundle_method(bundle).actor == "steering", actor)
     config = {
         "engine": ENGINE_VERSION,
         "episodes": episodes,
@@ -149,8 +151,6 @@ def evaluate_bundle(
     targets = config["conditioning"].get("targets", [None])
 
     def new_actor(target):
-        from d2t2.actors import make_actor
-
         return make_actor(bundle, num_envs, target, mode, settings)
 
     with _progress(progress, episodes * len(targets)) as advance:
@@ -173,18 +173,9 @@ def evaluate_bundle(
     return _result(bundle, config, scored, env.facts)
 
 
-def _resolved_mode(bundle, mode: EvaluationMode) -> str | None:
-    from d2t2.actors import bundle_mode
-
-    return bundle_mode(bundle, mode)
-
-
-def _steering_settings(bundle, actor: Mapping[str, Any] | None):
+def _steering_settings(bundle, steering: bool, actor: Mapping[str, Any] | None):
     """The steering actor's settings, the bundle's with ``actor`` over them; None for the
     methods without one (which refuse ``actor``)."""
-    from d2t2.actors import bundle_method
-
-    steering = bundle_method(bundle).actor == "steering"
     if actor and not steering:
         raise ConfigError(f"actor settings steer ours only; {bundle.method} has no steering actor")
     return bundle.actor.with_overrides(actor or {}) if steering else None

@@ -115,8 +115,6 @@ def apply_precision(cfg: ExperimentConfig) -> ExperimentConfig:
     :func:`d2t2.hardware.bf16_pays`), fp32 for the others (IQL's TD targets and the VAE's KL
     are precision-sensitive and cheap). A stage whose ``trainer.precision`` is set to anything
     but the default keeps it. The resolved values enter the stage keys and the logged config."""
-    import inspect
-
     from d2t2.hardware import (
         TRAINER_PRECISION,
         accelerator_problem,
@@ -124,6 +122,7 @@ def apply_precision(cfg: ExperimentConfig) -> ExperimentConfig:
         resolve_precision,
     )
     from d2t2.stages import STAGES
+    from d2t2.stages.common import constructor_defaults
 
     default = TrainerConfig().precision
     automatic = cfg.precision == "auto"
@@ -137,9 +136,7 @@ def apply_precision(cfg: ExperimentConfig) -> ExperimentConfig:
         stage_cls = STAGES.get(stage.kind)
         takes_it = getattr(stage_cls, "mixed_precision", False)
         if takes_it and automatic:
-            width = stage.params.get("n_embd")
-            if width is None:
-                width = inspect.signature(stage_cls.__init__).parameters["n_embd"].default
+            width = stage.params.get("n_embd", constructor_defaults(stage_cls)["n_embd"])
             takes_it = bf16_pays(width, stage.trainer.accelerator)
         stage.trainer.precision = TRAINER_PRECISION[cfg.precision if takes_it else "fp32"]
     return cfg

@@ -10,7 +10,6 @@ entry that fails to load is treated as missing: one warning line, then the stage
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import zipfile
@@ -36,7 +35,7 @@ from d2t2.home import (
 from d2t2.memory import over_budget
 from d2t2.methods import Method
 from d2t2.pipeline.context import RunContext
-from d2t2.stages.common import DataFacts
+from d2t2.stages.common import DataFacts, constructor_defaults
 
 log = logging.getLogger("d2t2")
 #: The stage params that size its memory, named when it does not fit (d2t2.memory).
@@ -107,14 +106,13 @@ class StagePlan:
         return self.directory.name
 
 
-def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePlan:
-    """The plan of stage ``name`` of ``run``, after the ``upstream`` stages' modules."""
-    from d2t2.pipeline.dataset import labels_digest
+def _sized_stage(name: str, run: RunContext, upstream: dict[str, Any]):
+    """Stage ``name``'s class, params, Trainer steps and batch size, refused in one line when
+    its memory estimate does not fit the budget (:mod:`d2t2.memory`)."""
     from d2t2.stages import STAGES
 
-    cfg, data = run.config, run.data
-    params, trainer_steps = stage_params(name, cfg, data.facts, run.method, upstream)
-    key = stage_key(name, params, cfg, data.digest, labels_digest(data.dm.trajectories))
+    cfg = run.config
+    params, trainer_steps = stage_params(name, cfg, run.data.facts, run.method, upstream)
     stage_cls = STAGES[cfg.stages[name].kind]
     batch_size = stage_batch_size(name, cfg)
     problem = over_budget(stage_cls.memory_estimate(params, batch_size))
@@ -122,6 +120,16 @@ def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePla
         sizes = {k: params[k] for k in SIZE_KEYS if k in params}
         shown = ", ".join(f"{k} {v}" for k, v in {**sizes, "batch_size": batch_size}.items())
         raise ConfigError(f"stage {name} ({shown}) {problem}")
+    return stage_cls, params, trainer_steps, batch_size
+
+
+def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePlan:
+    """The plan of stage ``name`` of ``run``, after the ``upstream`` stages' modules."""
+    from d2t2.pipeline.dataset import labels_digest
+
+    cfg, data = run.config, run.data
+    stage_cls, params, trainer_steps, batch_size = _sized_stage(name, run, upstream)
+    key = stage_key(name, params, cfg, data.digest, labels_digest(data.dm.trajectories))
     return StagePlan(
         name,
         stage_cls,
@@ -135,19 +143,15 @@ def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePla
 
 
 def check_every_stage_fits(run: RunContext) -> None:
-    """Plan every stage of the method before the first trains, so a stage too big for the
-    memory budget is refused before any training (:func:`plan_stage` checks each). A stage
-    that reads an earlier one's hyperparameters (the policy, the VAE's ``latent_dim``) sees
-    that stage's planned params in place of its module."""
-    planned: dict[str, Any] = {}
+    """Size every stage of the method against the memory budget before the first trains (no
+    cache keys: the label columns they hash do not exist yet). A stage that reads an earlier
+    one's hyperparameters (the policy, the VAE's ``latent_dim``) sees that stage's params in
+    place of its module."""
+    sized: dict[str, Any] = {}
     for name in run.method.stages:
-        plan = plan_stage(name, run, planned)
-        defaults = {
-            k: v.default
-            for k, v in inspect.signature(plan.stage_cls.__init__).parameters.items()
-            if v.default is not inspect.Parameter.empty
-        }
-        planned[name] = SimpleNamespace(hparams=SimpleNamespace(**{**defaults, **plan.params}))
+        stage_cls, params, _, _ = _sized_stage(name, run, sized)
+        hparams = {**constructor_defaults(stage_cls), **params}
+        sized[name] = SimpleNamespace(hparams=SimpleNamespace(**hparams))
 
 
 def run_stage(plan: StagePlan, dm, *, progress: bool, callbacks: Sequence[Any] = ()) -> StageResult:

@@ -23,6 +23,7 @@ checkpoint on disk stays the last good one (``tests/test_stages.py`` checks this
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -95,6 +96,15 @@ PARAM_CHOICES: dict[str, tuple[str, ...]] = {
 class TrainingDivergedError(D2T2Error):
     """A loss became NaN or infinite: lower the learning rate, enable gradient clipping or
     check the data. Nothing was saved over the last good checkpoint."""
+
+
+def constructor_defaults(stage_cls) -> dict[str, Any]:
+    """The constructor arguments a stage class gives a value of its own, with those values."""
+    return {
+        name: p.default
+        for name, p in inspect.signature(stage_cls.__init__).parameters.items()
+        if p.default is not inspect.Parameter.empty
+    }
 
 
 def check_finite(loss: torch.Tensor, what: str, update: int) -> torch.Tensor:
@@ -406,14 +416,7 @@ class TransformerStage(StageModule):
         each block's saved activations, 68 bytes per token and channel in fp32 (Korthikanti et
         al., 2022, eq. 2 at 4-byte floats), and its attention scores and band mask over the
         L = K x tokens-per-step tokens of a window (20 bytes per head and token pair)."""
-        import inspect
-
-        defaults = {
-            k: v.default
-            for k, v in inspect.signature(cls.__init__).parameters.items()
-            if v.default is not inspect.Parameter.empty
-        }
-        hp = {**defaults, **params}
+        hp = {**constructor_defaults(cls), **params}
         d, layers, heads = int(hp["n_embd"]), int(hp["n_layer"]), int(hp["n_head"])
         tokens = float(hp["context_length"]) * cls.tokens_per_step
         b = float(batch_size)
