@@ -111,6 +111,23 @@ TASKS = {
         "num_envs": 10,
         "metrics": ("return_mean", "success_rate", "pct_optimal"),
     },
+    # issue 30: the same mixture with the good policy the best *stationary* one (0.7245 of the
+    # optimum's 0.822 at p = 0.6): reaching the optimum needs improving on the data's best
+    "frozenlake-stationary": {
+        "experiment": "frozenlake",
+        "key": "data.recipe_params.p",
+        "title": "p (intended-move probability), mixture of a risky and a stationary policy",
+        "conditions": ["0.6"],
+        "extra": lambda c: {
+            "data.recipe_params.behaviour": "mixture",
+            "data.recipe_params.good": "stationary",
+            "data.recipe_params.epsilon": 0.1,
+            "data.episodes": 2000,
+        },
+        "episodes": 100,
+        "num_envs": 10,
+        "metrics": ("return_mean", "success_rate", "pct_optimal"),
+    },
     # the thesis task (docs/methods.md): the sure action at every decision is optimal
     "gambling": {
         "experiment": "gambling",

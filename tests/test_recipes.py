@@ -14,6 +14,13 @@ from minari.storage.datasets_root_dir import get_dataset_path
 from d2t2.cli import main
 from d2t2.collect import RECIPES, make_dataset
 from d2t2.collect.common import parse_params, validate_dataset_id
+from d2t2.envs.frozenlake import (
+    discounted_optimal_policy,
+    optimal_success_probability,
+    policy_success_probability,
+    shortest_path_policy,
+    transition_model,
+)
 from d2t2.errors import ConfigError
 
 
@@ -81,7 +88,6 @@ def test_frozenlake_custom_map_and_optimal_behaviour():
 
 
 def test_frozenlake_shortest_path_is_the_risky_policy():
-    from d2t2.envs.frozenlake import policy_success_probability, shortest_path_policy
 
     risky = shortest_path_policy("4x4")
     # down, right, down, left / down, -, down, - / right, down, down, - / -, right, right, -
@@ -107,6 +113,35 @@ def test_frozenlake_mixture_records_the_exact_success_of_each_behaviour():
     assert record["risky_success"] <= record["greedy_success"] < record["good_success"]
     params = parse_params(RECIPES["frozenlake"], {"behaviour": "mixture"})
     assert RECIPES["frozenlake"].default_episodes(params) == 2000
+
+
+def test_frozenlake_mixture_with_a_stationary_good_policy_leaves_room_above_the_data():
+    """issue 30: the good episodes follow the best stationary policy, below the time-dependent
+    optimum, so cloning the best behaviour in the data cannot reach the optimum."""
+    dataset_id = make("frozenlake", episodes=20, behaviour="mixture", good="stationary")
+    assert dataset_id == "d2t2/frozenlake-4x4-p0_6-behaviourmixture-goodstationary-v0"
+    dataset, record = check_minari_dataset(dataset_id, 20)
+    assert record["good"] == "stationary"
+    assert record["good_success"] == pytest.approx(0.7245, abs=1e-4)
+    assert record["good_success"] < record["optimal_success"] - 0.09
+    assert "best stationary policy" in dataset.storage.metadata["description"]
+    # the default good policy is still the optimum, under the same id as before
+    assert make("frozenlake", episodes=2, behaviour="mixture") == (
+        "d2t2/frozenlake-4x4-p0_6-behaviourmixture-v0"
+    )
+
+
+def test_discounted_optimal_policy_is_stationary_and_below_the_finite_horizon_optimum():
+    trans, reward, terminal, _ = transition_model("4x4", 0.6)
+    policy = discounted_optimal_policy(trans, reward, terminal, 0.99)
+    assert policy.shape == (16,)
+    stationary = policy_success_probability(np.eye(4)[policy], "4x4", 0.6)
+    assert stationary == pytest.approx(0.7245, abs=1e-4)
+    assert stationary < optimal_success_probability("4x4", 0.6) - 0.09
+    # on the deterministic map the discount only breaks ties: it reaches the goal surely
+    trans, reward, terminal, _ = transition_model("4x4", 1.0)
+    policy = discounted_optimal_policy(trans, reward, terminal, 0.99)
+    assert policy_success_probability(np.eye(4)[policy], "4x4", 1.0) == pytest.approx(1.0)
 
 
 def test_frozenlake_weak_behaviour_is_q_learning_stopped_early():
@@ -217,6 +252,7 @@ def test_default_ids_are_valid_minari_ids():
         ("frozenlake", {"p": "high"}, r"p='high': must be a number \(valid keys"),
         ("frozenlake", {"p": "1.5"}, r"p=1.5: must lie in \[0, 1\]"),
         ("frozenlake", {"behaviour": "dqn"}, r"must be one of qlearning, weak, mixture, optimal"),
+        ("frozenlake", {"good": "best"}, r"good='best': must be one of optimal, stationary"),
         ("frozenlake", {"map_name": "SXG"}, r"map_name="),
         ("tailgate", {"d_mark": "inf"}, r"finite"),
         ("tailgate", {"ref_episodes": "2.5"}, r"must be an integer"),

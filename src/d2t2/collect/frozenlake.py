@@ -12,9 +12,13 @@ epsilon-greedy. Behaviours:
   policy, epsilon 0.4, so value-based methods have room above the behaviour;
 * ``mixture``: each episode follows, with probability ``risky_share`` (0.8), the *risky*
   policy - the shortest path on the deterministic map, optimal only at p = 1, it walks beside
-  holes - and otherwise the *good* one, the exact time-dependent optimal policy; both
-  epsilon-greedy with epsilon 0.1, 2000 episodes. The risky path is sometimes lucky, so the top
-  returns do not tell the good actions from the lucky ones (issue 16);
+  holes - and otherwise the *good* one; both epsilon-greedy with epsilon 0.1, 2000 episodes.
+  The risky path is sometimes lucky, so the top returns do not tell the good actions from the
+  lucky ones (issue 16). ``good="optimal"`` (default): the good policy is the exact
+  time-dependent optimum, so cloning its episodes is enough; ``good="stationary"``: the best
+  stationary policy of the ``gamma``-discounted task (it never takes the short risky path when
+  little time is left, 0.7245 of 0.822 at p = 0.6), so a method must improve on the best
+  behaviour in the data to approach the optimum (issue 30);
 * ``optimal``: the exact finite-horizon optimal policy, epsilon 0.4.
 
 The references are exact: ``ref_min_score`` is the uniform random policy's success probability
@@ -45,6 +49,7 @@ from d2t2.collect.common import (
 from d2t2.envs import FROZENLAKE_ID
 from d2t2.envs.frozenlake import (
     DEFAULT_HORIZON,
+    discounted_optimal_policy,
     finite_horizon_value_iteration,
     policy_success_probability,
     resolve_desc,
@@ -54,6 +59,7 @@ from d2t2.envs.frozenlake import (
 )
 
 BEHAVIOURS = ("qlearning", "weak", "mixture", "optimal")
+GOOD_POLICIES = ("optimal", "stationary")
 #: epsilon when none is given: DoC's 0.4, and 0.1 for the mixture (issue 16)
 DEFAULT_EPSILON = {"qlearning": 0.4, "weak": 0.4, "optimal": 0.4, "mixture": 0.1}
 
@@ -76,6 +82,9 @@ class FrozenLakeParams:
     """Q-learning sweeps of the ``weak`` behaviour"""
     risky_share: float = 0.8
     """share of the ``mixture``'s episodes that follow the risky shortest path"""
+    good: Literal["optimal", "stationary"] = "optimal"
+    """the ``mixture``'s good policy: the time-dependent optimum, or the best stationary policy
+    of the ``gamma``-discounted task"""
 
     @property
     def eps(self) -> float:
@@ -95,6 +104,8 @@ class FrozenLakeParams:
             out["risky_share"] = "must lie in [0, 1]"
         if not 0.0 < self.gamma <= 1.0:
             out["gamma"] = "must lie in (0, 1]"
+        if self.good not in GOOD_POLICIES:
+            out["good"] = f"must be one of {', '.join(GOOD_POLICIES)}"
         try:
             resolve_desc(self.map_name)
         except ValueError as err:
@@ -210,19 +221,27 @@ def _behaviour(params: FrozenLakeParams, lake: _Lake, rng: np.random.Generator) 
             facts={},
         )
     risky = np.broadcast_to(shortest_path_policy(lake.desc), (lake.horizon, lake.n_s))
+    if params.good == "optimal":
+        good, good_text = lake.optimal, f"the exact {lake.horizon}-step optimal policy"
+    else:
+        trans, reward, terminal, _ = transition_model(lake.desc, lake.p)
+        stationary = discounted_optimal_policy(trans, reward, terminal, params.gamma)
+        good = np.broadcast_to(stationary, (lake.horizon, lake.n_s))
+        good_text = f"the best stationary policy (discount {params.gamma:g})"
     return _Behaviour(
-        policies=[risky, lake.optimal],
+        policies=[risky, good],
         shares=[params.risky_share, 1.0 - params.risky_share],
         trained=(
             f"a mixture: {params.risky_share:g} of the episodes follow the risky shortest path "
-            f"of the deterministic map, the rest the exact {lake.horizon}-step optimal policy"
+            f"of the deterministic map, the rest {good_text}"
         ),
         facts={
             "risky_share": params.risky_share,
+            "good": params.good,
             "risky_success": lake.greedy_success(risky),
             "risky_success_expected": lake.greedy_success(risky, params.eps),
-            "good_success": lake.greedy_success(lake.optimal),
-            "good_success_expected": lake.greedy_success(lake.optimal, params.eps),
+            "good_success": lake.greedy_success(good),
+            "good_success_expected": lake.greedy_success(good, params.eps),
         },
     )
 

@@ -283,6 +283,27 @@ def optimal_policy(
     return finite_horizon_value_iteration(trans, reward, terminal, horizon)[1]
 
 
+def discounted_optimal_policy(
+    trans: np.ndarray, reward: np.ndarray, terminal: np.ndarray, gamma: float
+) -> np.ndarray:
+    """The best *stationary* policy (S,) int of the gamma-discounted task (value iteration to
+    convergence; ties to the lowest action). It ignores the time limit: the time-dependent
+    optimum of :func:`finite_horizon_value_iteration` takes the short risky path when little
+    time is left and this policy never does, so it is what a good behaviour that does not read
+    the clock can be (issue 30: data whose best episodes are not optimal)."""
+    n_s = trans.shape[0]
+    values = np.zeros(n_s)
+    for _ in range(100_000):
+        q = reward + gamma * trans @ values
+        q[terminal] = 0.0
+        new = q.max(axis=1)
+        done = np.abs(new - values).max() < 1e-12
+        values = new
+        if done:
+            break
+    return q.argmax(axis=1).astype(np.int64)
+
+
 def optimal_success_probability(
     map_name_or_desc: MapSpec, p: float, horizon: int = DEFAULT_HORIZON
 ) -> float:
@@ -354,6 +375,7 @@ __all__ = [
     "DEFAULT_HORIZON",
     "DEFAULT_P",
     "StochasticFrozenLakeEnv",
+    "discounted_optimal_policy",
     "empirical_model",
     "finite_horizon_value_iteration",
     "optimal_policy",
