@@ -88,12 +88,20 @@ class _Guidance:
 
     codebook_head = True
 
-    def __init__(self, probs, select="q", min_prob=0.05, action_min_prob=1.0, q_margin=0.0):
+    def __init__(
+        self,
+        probs,
+        select="q",
+        min_prob=0.05,
+        action_min_prob=1.0,
+        q_margin=0.0,
+        twin_margin=0.0,
+    ):
         self.probs = torch.tensor(probs)
         self.code_valid = torch.ones(3, dtype=torch.bool)
         self.hparams = _Hp(context_length=2)
         #: the actor's settings to run it with (the experiment's ``actor:`` section)
-        self.settings = ActorConfig(select, min_prob, action_min_prob, q_margin)
+        self.settings = ActorConfig(select, min_prob, action_min_prob, q_margin, twin_margin)
 
     def codes(self):
         return torch.eye(3)
@@ -125,20 +133,25 @@ class _Policy:
 
 
 class _Value:
-    """Q(s, a) = a fixed number per action."""
+    """Q(s, a) = a fixed number per action; the second twin critic above the first by
+    ``disagreement`` (per action, 0 by default)."""
 
-    def __init__(self, q):
+    def __init__(self, q, disagreement=None):
         self.q = torch.tensor(q)
+        self.disagreement = torch.zeros_like(self.q) if disagreement is None else disagreement
+        self.disagreement = torch.as_tensor(self.disagreement, dtype=self.q.dtype)
 
     def q_value(self, observations, actions, timesteps=None, previous=None):
         return self.q[actions]
 
-    def q_values(self, observations, timesteps=None, previous=None):
-        return self.q.expand(len(observations), -1).clone()
+    def twin_q_values(self, observations, timesteps=None, previous=None):
+        q = self.q.expand(len(observations), -1)
+        return q.clone(), q + self.disagreement
 
 
-def _act(guidance, q):
-    actor = SteeringActor(_Policy(), guidance, _Value(q), num_envs=2, settings=guidance.settings)
+def _act(guidance, q, disagreement=None):
+    value = _Value(q, disagreement)
+    actor = SteeringActor(_Policy(), guidance, value, num_envs=2, settings=guidance.settings)
     actor.begin(np.ones(2, dtype=bool))
     action = actor.act(torch.zeros(2, 3), torch.zeros(2, dtype=torch.long))
     return action.tolist(), actor
@@ -187,6 +200,21 @@ def test_the_critic_overrides_the_policys_own_pick_only_by_more_than_q_margin():
     action, actor = _act(_Guidance([0.6, 0.3, 0.1], q_margin=2.5), q=[0.0, 1.0, 2.0])
     assert action == [0, 0] and actor.chosen.tolist() == [0, 0]
     assert _act(_Guidance([0.6, 0.3, 0.1], q_margin=1.5), q=[0.0, 1.0, 2.0])[0] == [2, 2]
+
+
+def test_the_critic_overrides_the_policys_pick_only_where_its_twin_critics_agree():
+    # one candidate code; its policy's greedy action 0, the critic prefers action 2 by 1
+    guidance = dict(probs=[0.97, 0.02, 0.01], action_min_prob=0.0)
+    q = [1.0, 0.5, 2.0]
+    assert _act(_Guidance(**guidance), q, disagreement=[0.0, 0.0, 3.0])[0] == [2, 2]
+    # the twin critics disagree on action 2 by 3: its lower bound 2 - 3 is below the pick
+    kw = dict(guidance, twin_margin=1.0)
+    assert _act(_Guidance(**kw), q, disagreement=[0.0, 0.0, 3.0])[0] == [0, 0]
+    # by 0.5 they agree enough: 2 - 0.5 > 1
+    assert _act(_Guidance(**kw), q, disagreement=[0.0, 0.0, 0.5])[0] == [2, 2]
+    # the policy's own proposal is never discounted, however uncertain
+    assert _act(_Guidance(**kw), q, disagreement=[5.0, 0.0, 0.5])[0] == [2, 2]
+    assert _act(_Guidance(**kw), [1.0, 0.5, 0.9], disagreement=[5.0, 0.0, 0.0])[0] == [0, 0]
 
 
 def _policy_losses(advantages, stats, **weighting):

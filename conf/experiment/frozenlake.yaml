@@ -17,26 +17,22 @@ stages:
     batch_size: 512
     params:
       # issue 16: a sparse goal-reaching task (the IQL paper's AntMaze settings: a high
-      # expectile, beta 10) on rewards scaled by CORL's rule (x 100 here), and a critic that
-      # sees the time left: the optimum within the 100-step limit is time-dependent (more than
-      # the best stationary policy gets; docs/methods.md). FrozenLake's dynamics do not
-      # change with time, so every transition trains the critic at every time (time_relabel),
-      # undiscounted (gamma 1: the finite horizon is the objective). docs/methods.md.
+      # expectile, beta 10) on rewards scaled by CORL's rule (x 100 here), undiscounted (gamma
+      # 1: the return within the 100-step limit is the objective, and its optimum is
+      # time-dependent, more than the best stationary policy gets; docs/methods.md). With gamma
+      # 1 the value stage's rules from the data (stages/value.py, "Settings from the data")
+      # make the critic time-aware, relabel every transition at every time, and bound its
+      # targets by the data's returns (0 and 1): unbounded, V(start) diverged at p = 1
+      # (docs/results.md, the value check).
       # Expectile 0.99, not the paper's 0.9: V is an expectile over the data's actions, and an
       # epsilon-greedy behaviour rarely takes the best one; at 0.95 IQL's own fixed point on
-      # the data stays well below the optimum (benchmarks/diagnostics/value_check.py). With
-      # gamma 1 a near-max expectile needs the targets bounded by the returns the task can
-      # have (0 and 1): unbounded, V(start) diverged at p = 1 (docs/results.md, the value check).
+      # the data stays well below the optimum (benchmarks/diagnostics/value_check.py).
       expectile: 0.99
-      return_min: 0
-      return_max: 1
       beta: 10.0
       # 96 wide, not 128: as good a critic on the value check at 0.57x the FLOPs
       # (docs/benchmarks.md, "Choosing the defaults")
       hidden_dim: 96
       gamma: 1.0
-      time_aware: true
-      time_relabel: true
       # a faster target and step size than CORL's (3e-4, 0.005): 5000 updates propagate the
       # goal's value over ~40-step paths (benchmarks/diagnostics/value_check.py)
       lr: 0.001

@@ -74,6 +74,7 @@ class SteeringActor(Actor):
         self.action_min_prob = float(settings.action_min_prob)
         self.select = settings.select
         self.q_margin = float(settings.q_margin)
+        self.twin_margin = float(settings.twin_margin)
         #: the chosen code's index per row at the last step (diagnostics)
         self.chosen: torch.Tensor | None = None
 
@@ -148,8 +149,12 @@ class SteeringActor(Actor):
         plausible = probs >= self.action_min_prob
         greedy = probs.argmax(-1)
         plausible[torch.arange(len(probs)), greedy] = True
-        q = self.value.q_values(observations, timesteps, previous)  # (M, n), one critic forward
-        q[torch.arange(len(q)), greedy] += bonus
+        q1, q2 = self.value.twin_q_values(observations, timesteps, previous)  # one forward
+        # every action but the policy's pick is scored by a lower bound: its Q less
+        # twin_margin times the twin critics' disagreement there (what the data leaves open)
+        q = torch.minimum(q1, q2) - self.twin_margin * (q1 - q2).abs()
+        rows = torch.arange(len(q))
+        q[rows, greedy] = torch.minimum(q1, q2)[rows, greedy] + bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 

@@ -197,6 +197,7 @@ class ActorConfig:
     min_prob: float = 0.05
     action_min_prob: float = 0.1
     q_margin: float = 0.0
+    twin_margin: float = 0.0
 
     def problems(self) -> dict[str, str]:
         out = {}
@@ -206,8 +207,10 @@ class ActorConfig:
             value = getattr(self, name)
             if not (_number(value) and 0.0 <= value <= 1.0):
                 out[name] = f"must be in [0, 1], got {value!r}"
-        if not (_number(self.q_margin) and self.q_margin >= 0.0):
-            out["q_margin"] = f"must be >= 0, got {self.q_margin!r}"
+        for name in ("q_margin", "twin_margin"):
+            value = getattr(self, name)
+            if not (_number(value) and value >= 0.0):
+                out[name] = f"must be >= 0, got {value!r}"
         return out
 
     def with_overrides(self, overrides: Mapping[str, Any], where: str = "actor") -> ActorConfig:

@@ -57,15 +57,17 @@ class StageResult:
 def stage_params(
     name: str, cfg: ExperimentConfig, facts: DataFacts, method: Method, upstream: dict[str, Any]
 ) -> tuple[dict[str, Any], int]:
-    """The stage's constructor arguments (what the data and the method decide, then the
-    configured hyperparameters) and the Trainer's ``max_steps``."""
+    """The stage's constructor arguments (what the data and the method decide, the settings a
+    rule takes from the data where the config is silent, then the configured
+    hyperparameters) and the Trainer's ``max_steps``."""
     from d2t2.stages import STAGES
 
     stage_cfg = cfg.stages[name]
     stage_cls = STAGES[stage_cfg.kind]
     budget_params, trainer_steps = stage_cls.budget(stage_cfg.trainer.max_steps)
     derived = stage_cls.params_from_data(facts, method, upstream)
-    return {**derived, **budget_params, **stage_cfg.params}, trainer_steps
+    ruled = stage_cls.settings_from_data(stage_cfg.params, facts)
+    return {**derived, **ruled, **budget_params, **stage_cfg.params}, trainer_steps
 
 
 def stage_batch_size(name: str, cfg: ExperimentConfig) -> int:

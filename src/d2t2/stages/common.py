@@ -52,6 +52,8 @@ class DataFacts:
     max_timestep: int  # longest episode + 1
     horizon: int = 0  # the evaluation env's time limit, else the longest episode
     return_spread: float = 0.0  # max - min episode return over the training episodes
+    return_min: float = 0.0  # the lowest and highest episode return of the training episodes
+    return_max: float = 0.0
 
 
 def _positive(x: Any) -> bool:
@@ -220,6 +222,13 @@ class StageModule(L.LightningModule):
         """The derived constructor arguments (``method`` is the :class:`d2t2.methods.Method`,
         ``upstream`` the trained modules of the stages before this one, by stage name)."""
         return {"obs_dim": facts.obs_dim, "obs_mean": facts.obs_mean, "obs_std": facts.obs_std}
+
+    @classmethod
+    def settings_from_data(cls, configured: Mapping[str, Any], facts: DataFacts) -> dict:
+        """Hyperparameters the config left out that a documented rule sets from the data and
+        the ones it did set (ValueStage: "Settings from the data"); the config always wins,
+        and the result is among the stage's recorded params. None by default."""
+        return {}
 
     @classmethod
     def budget(cls, max_steps: int) -> tuple[dict[str, Any], int]:

@@ -46,6 +46,17 @@ Undiscounted bootstrapping (gamma 1) towards a near-max expectile has no contrac
 the critics' noise from compounding (what it did without the bounds: docs/methods.md, deviation
 list, and docs/results.md, the value check).
 
+Settings from the data (:meth:`ValueStage.settings_from_data`, issue 30). A user's dataset
+gets the settings FrozenLake's were chosen by, as rules on what the config and the data say,
+each only where the config leaves the key out (the run's params record the outcome):
+``gamma`` 1 (the task's objective is the return within its time limit, FrozenLake) makes the
+critic time-aware (the optimum depends on the time left), its targets bounded by the training
+episodes' lowest and highest return (which assumes the data's best episode reaches the best
+return the task has, true of a goal-reaching task with 0/1 returns; not of a dense reward),
+and a time-aware critic relabels time (the dynamics are taken to be time-homogeneous; set
+``time_relabel: false`` where they are not). docs/methods.md lists every per-task setting
+before and after.
+
 One update, one optimiser step. The three losses read the parameters as they were before the
 update (V's target critics, Q's target V(s'), the actor's advantages), and each trains its own
 network, so summing them and taking one backward pass and one Adam step over the three networks
@@ -207,6 +218,22 @@ class ValueStage(StageModule):
             "horizon": facts.horizon,
         }
 
+    @classmethod
+    def settings_from_data(cls, configured: Mapping[str, Any], facts: DataFacts) -> dict:
+        """Settings from the data (module docstring): an undiscounted critic (``gamma`` 1)
+        sees the time left (``time_aware``), learns every transition at every time
+        (``time_relabel``, after ``time_aware``) and bounds its targets by the training
+        episodes' return range (``return_min`` / ``return_max``); each only where the config
+        does not set it."""
+        rules: dict[str, Any] = {}
+        if float(configured.get("gamma", 0.99)) == 1.0:
+            rules["time_aware"] = True
+            if facts.return_max > facts.return_min:
+                rules.update(return_min=facts.return_min, return_max=facts.return_max)
+        if configured.get("time_aware", rules.get("time_aware", False)):
+            rules["time_relabel"] = True
+        return {k: v for k, v in rules.items() if k not in configured}
+
     @torch.no_grad()
     def compute_labels(self, store) -> dict[str, np.ndarray]:
         """V(s_t) and Q(s_t, a_t) at every step and V(s_T) of every episode's final state (a
@@ -333,12 +360,27 @@ class ValueStage(StageModule):
     ) -> torch.Tensor:
         """Discrete actions: min_i Q_target_i(s, a[, t]) for every action a at once (B, n), in
         reward units (one forward of each critic; :meth:`q_value` column by column)."""
+        return torch.minimum(*self.twin_q_values(observations, timesteps, previous))
+
+    @torch.no_grad()
+    def twin_q_values(
+        self,
+        observations: torch.Tensor,
+        timesteps: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Discrete actions: Q_target_1 and Q_target_2 (each (B, n), reward units). Their
+        difference is the twin critics' disagreement, the ensemble's measure of how little the
+        data pins Q(s, a) (the steering actor's ``twin_margin``)."""
         if not self.discrete:
             raise ValueError("q_values needs discrete actions; use q_value(observations, actions)")
         x = self._critic_input(self._state(observations, previous), timesteps)
-        q = torch.minimum(self.q_target.q1(x), self.q_target.q2(x)) / self.hparams.reward_scale
+        scale = self.hparams.reward_scale
+        q1, q2 = self.q_target.q1(x) / scale, self.q_target.q2(x) / scale
         done = self._no_time_left(timesteps)
-        return q if done is None else q.masked_fill(done[:, None], 0.0)
+        if done is None:
+            return q1, q2
+        return q1.masked_fill(done[:, None], 0.0), q2.masked_fill(done[:, None], 0.0)
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
