@@ -153,7 +153,10 @@ QUICK_RUNS = {
         ["gambling", "choice", "BC,IQL", "--seeds", "0", "--episodes", "4"],
         "IQL - BC, paired",
     ),
-    "diagnostics/steering_settings.py": (["gambling", "choice", "0", "0:0.1"], "mean over 1 seeds"),
+    "diagnostics/steering_settings.py": (
+        ["gambling", "choice", "0", "0:0.1,twin_margin=2:q_margin=0"],
+        "mean over 1 seeds",
+    ),
     "diagnostics/tailgate_iql.py": (["30", "0", "0.7"], "d_mark 30 seed 0 expectile 0.7"),
     "diagnostics/value_check.py": (["frozenlake", "0.6", "0"], "| 0 |"),
 }

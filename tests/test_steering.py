@@ -262,23 +262,30 @@ def test_tailgate_steering_weights_its_policy_and_a_method_without_a_critic_cann
         load_experiment("tailgate-bc", {"stages.policy.params.weighting": "advantage"})
 
 
-def test_frozenlake_steering_keeps_the_policys_pick_on_ties_and_reads_the_whole_support():
-    for method in ("d2t2-steer-n", "d2t2-steer"):
-        cfg = load_experiment(f"frozenlake-{method}")
-        assert cfg.stages["guidance"].params["head"] == "codebook"
-        assert cfg.actor.q_margin == 0.01 and cfg.actor.action_min_prob == 0.0
+def test_ours_has_no_per_task_actor_settings_and_they_are_no_stages_params():
+    """issue 30: the twin critics' agreement replaced FrozenLake's q_margin 0.01 and
+    action_min_prob 0 (docs/methods.md); every task's ours acts with the defaults."""
+    assert ActorConfig() == ActorConfig(action_min_prob=0.0, q_margin=0.0, twin_margin=1.0)
+    for task in ("frozenlake", "gambling"):
+        for method in ("d2t2-steer-n", "d2t2-steer"):
+            cfg = load_experiment(f"{task}-{method}")
+            assert cfg.stages["guidance"].params["head"] == "codebook"
+            assert cfg.actor == ActorConfig()
     # the actor's settings are no stage's parameters: g_zeta's cache key does not hold them
     assert "q_margin" not in load_experiment("frozenlake-d2t2-steer-n").stages["guidance"].params
-    assert load_experiment("frozenlake-d2t2").actor == ActorConfig()
     with pytest.raises(ConfigError, match=r"actor\.q_margin: must be >= 0"):
         load_experiment("frozenlake-d2t2-steer-n", {"actor.q_margin": -0.1})
+    with pytest.raises(ConfigError, match=r"actor\.twin_margin: must be >= 0"):
+        load_experiment("frozenlake-d2t2-steer-n", {"actor.twin_margin": -1})
     with pytest.raises(ConfigError, match="q_margin"):
         load_experiment("frozenlake-d2t2-steer-n", {"stages.guidance.params.q_margin": 0.1})
 
 
 def test_actor_settings_override_what_a_bundle_recorded_and_older_bundles_keep_theirs(tmp_path):
     recorded = Bundle(tmp_path, {"actor": {"q_margin": 0.01, "action_min_prob": 0.0}})
-    assert recorded.actor == ActorConfig(q_margin=0.01, action_min_prob=0.0)
+    # a section from before twin_margin acts as it did: no twin margin
+    assert recorded.actor == ActorConfig(q_margin=0.01, action_min_prob=0.0, twin_margin=0.0)
+    assert Bundle(tmp_path, {"actor": {}}).actor == ActorConfig(action_min_prob=0.1, twin_margin=0)
     assert recorded.actor.with_overrides({"q_margin": 0.5}).q_margin == 0.5
     with pytest.raises(ConfigError, match=r"actor\.margin: not an actor setting"):
         recorded.actor.with_overrides({"margin": 0.5})
@@ -287,6 +294,6 @@ def test_actor_settings_override_what_a_bundle_recorded_and_older_bundles_keep_t
     # a bundle from before the actor: section: its guidance module's params, and where one
     # was absent what its actor did then (the greedy action only, no margin)
     older = Bundle(tmp_path, {}, legacy_actor={"select": "q", "min_prob": 0.2})
-    assert older.actor == ActorConfig(min_prob=0.2, action_min_prob=1.0, q_margin=0.0)
+    assert older.actor == ActorConfig(min_prob=0.2, action_min_prob=1.0, twin_margin=0.0)
     with pytest.raises(ModelError, match=r"manifest.json: actor\.q_margin"):
         _ = Bundle(tmp_path, {"actor": {"q_margin": -1}}).actor

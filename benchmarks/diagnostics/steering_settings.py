@@ -4,13 +4,15 @@ FrozenLake").
     python benchmarks/diagnostics/steering_settings.py TASK CONDITION SEEDS SETTINGS [key=value ...]
         [--quick]
 
-    e.g. ... frozenlake 1.0 0,1,2,3,4 0:0.1,0.01:0.1,0.01:0.05
+    e.g. ... frozenlake 1.0 0,1,2,3,4 0:0.1,0.01:0.1,twin_margin=1,twin_margin=2
 
 For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
 ``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION as that script
 does, then evaluates the *same* bundle on that script's evaluation episodes once per setting
-``q_margin:action_min_prob[:min_prob]`` (the experiment's ``actor:`` settings, docs/methods.md;
-``min_prob`` defaults to the bundle's) and prints the success rate
+``KEY=VALUE[:KEY=VALUE ...]`` (the experiment's ``actor:`` settings, docs/methods.md; the
+others the bundle's), or the positional ``q_margin:action_min_prob[:min_prob]`` of the
+measurements before issue 30 (``twin_margin`` 0 then; ``min_prob`` defaults to the bundle's),
+and prints the success rate
 (PointMaze: the normalised score; Tailgate and gambling: the mean return) per seed and the
 mean over seeds. The settings are applied at evaluation only,
 so the policy and g_zeta are the same for every setting; the method's config values are what the
@@ -33,10 +35,16 @@ methods = bench_methods()
 from d2t2.pipeline import run_pipeline  # noqa: E402
 
 
-def actor_settings(q_margin: float, action_min_prob: float, min_prob: float | None = None):
-    """The ``actor`` overrides of one setting (the bundle's own ``min_prob`` unless given)."""
-    out = {"q_margin": q_margin, "action_min_prob": action_min_prob}
-    return out if min_prob is None else {**out, "min_prob": min_prob}
+def actor_settings(item: str) -> dict:
+    """The ``actor`` overrides of one setting: named (``twin_margin=1:q_margin=0``, the others
+    the bundle's), or positional ``q_margin:action_min_prob[:min_prob]`` with ``twin_margin``
+    0, the actor the measurements before issue 30 screened (``min_prob`` the bundle's unless
+    given)."""
+    if "=" in item:
+        return {k: float(v) for k, v in (pair.split("=", 1) for pair in item.split(":"))}
+    values = [float(x) for x in item.split(":")]
+    out = {"q_margin": values[0], "action_min_prob": values[1], "twin_margin": 0.0}
+    return out if len(values) < 3 else {**out, "min_prob": values[2]}
 
 
 def main() -> None:
@@ -44,7 +52,7 @@ def main() -> None:
         sys.exit(__doc__.split("\n\n")[1])
     task, condition = sys.argv[1], sys.argv[2]
     seeds = [int(s) for s in sys.argv[3].split(",")]
-    settings = [tuple(float(x) for x in item.split(":")) for item in sys.argv[4].split(",")]
+    settings = sys.argv[4].split(",")
     overrides = dict(kv.split("=", 1) for kv in sys.argv[5:])
     spec = methods.TASKS[task]
     experiment, extra = methods.experiment_of(spec["experiment"], "d2t2-steer-n")
@@ -61,15 +69,12 @@ def main() -> None:
         )
         rows[seed] = {}
         for setting in settings:
-            actor = actor_settings(*setting)
+            actor = actor_settings(setting)
             metrics = methods.evaluate_combo(result.bundle_path, task, seed, QUICK, actor=actor)
-            metrics = metrics.metrics
-            rows[seed][" / ".join(f"{x:g}" for x in setting)] = round(
-                metrics[headline_score(task)], 3
-            )
+            rows[seed][setting] = round(metrics.metrics[headline_score(task)], 3)
         print(f"{task} {condition} seed {seed}: {rows[seed]}", flush=True)
     columns = list(next(iter(rows.values())))
-    print("q_margin / action_min_prob[ / min_prob] | " + " | ".join(columns))
+    print("actor setting | " + " | ".join(columns))
     means = [sum(rows[s][c] for s in rows) / len(rows) for c in columns]
     print(f"mean over {len(rows)} seeds | " + " | ".join(f"{m:.3f}" for m in means))
 

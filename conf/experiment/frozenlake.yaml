@@ -16,19 +16,18 @@ stages:
     # (benchmarks/diagnostics/value_check.py; figures in docs/results.md, the value check)
     batch_size: 512
     params:
-      # issue 16: a sparse goal-reaching task (the IQL paper's AntMaze settings: a high
-      # expectile, beta 10) on rewards scaled by CORL's rule (x 100 here), undiscounted (gamma
-      # 1: the return within the 100-step limit is the objective, and its optimum is
-      # time-dependent, more than the best stationary policy gets; docs/methods.md). With gamma
-      # 1 the value stage's rules from the data (stages/value.py, "Settings from the data")
-      # make the critic time-aware, relabel every transition at every time, and bound its
-      # targets by the data's returns (0 and 1): unbounded, V(start) diverged at p = 1
-      # (docs/results.md, the value check).
+      # issue 16: a sparse goal-reaching task on rewards scaled by CORL's rule (x 100 here),
+      # undiscounted (gamma 1: the return within the 100-step limit is the objective, and its
+      # optimum is time-dependent, more than the best stationary policy gets;
+      # docs/methods.md). The value stage's rules from the data (stages/value.py, "Settings
+      # from the data") take it from there: the 0/1 rewards get the IQL paper's AntMaze beta
+      # 10; gamma 1 makes the critic time-aware, relabels every transition at every time and
+      # bounds its targets by the data's returns (0 and 1): unbounded, V(start) diverged at
+      # p = 1 (docs/results.md, the value check).
       # Expectile 0.99, not the paper's 0.9: V is an expectile over the data's actions, and an
       # epsilon-greedy behaviour rarely takes the best one; at 0.95 IQL's own fixed point on
       # the data stays well below the optimum (benchmarks/diagnostics/value_check.py).
       expectile: 0.99
-      beta: 10.0
       # 96 wide, not 128: as good a critic on the value check at 0.57x the FLOPs
       # (docs/benchmarks.md, "Choosing the defaults")
       hidden_dim: 96

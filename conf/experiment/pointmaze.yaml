@@ -9,8 +9,9 @@ stages:
   value:
     config: value
     params:
+      # the IQL paper's AntMaze expectile (its beta 10 follows from the 0/1 rewards:
+      # stages/value.py, "Settings from the data")
       expectile: 0.9
-      beta: 10.0
     trainer:
       # issue 16: at 2000 IQL updates (the bench's budget until Dec 18) IQL's own actor scored
       # 62 against BC's 84 on umaze (ten seeds); at 10000, 99.7 (docs/results.md, PointMaze)

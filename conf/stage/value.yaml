@@ -4,7 +4,8 @@ kind: value
 params:
   gamma: 0.99
   expectile: 0.7
-  beta: 3.0
+  # beta: 10 on binary rewards, else 3 (stages/value.py, "Settings from the data"); set it
+  # here or in an experiment to fix it
   tau: 0.005
   hidden_dim: 256
   n_hidden: 2

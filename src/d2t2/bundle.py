@@ -41,7 +41,9 @@ PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".ckpt", ".bin", ".joblib")
 #: ``actor:`` section: a bundle of then has them in its guidance module's hparams, and its actor
 #: took these where one was absent (the greedy action only, no margin).
 LEGACY_ACTOR_PARAMS = ("select", "min_prob", "action_min_prob", "q_margin")
-LEGACY_ACTOR_DEFAULTS = {"action_min_prob": 1.0, "q_margin": 0.0}
+LEGACY_ACTOR_DEFAULTS = {"action_min_prob": 1.0, "q_margin": 0.0, "twin_margin": 0.0}
+#: what a recorded ``actor`` section without these keys acted with (the defaults before issue 30)
+ACTOR_DEFAULTS_BEFORE_TWIN_MARGIN = {"action_min_prob": 0.1, "twin_margin": 0.0}
 
 
 @dataclass
@@ -65,6 +67,8 @@ class Bundle:
         recorded = self.manifest.get("actor")
         if recorded is None:
             recorded = {**LEGACY_ACTOR_DEFAULTS, **self.legacy_actor} if self.legacy_actor else {}
+        elif isinstance(recorded, dict):
+            recorded = {**ACTOR_DEFAULTS_BEFORE_TWIN_MARGIN, **recorded}
         try:
             return ActorConfig().with_overrides(recorded, f"{self.path / MANIFEST}: actor")
         except ConfigError as err:

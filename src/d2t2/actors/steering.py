@@ -31,14 +31,19 @@ class SteeringActor(Actor):
     4. the best-scoring code (ties to the more probable one) becomes step t's token, its action
        the action. ``select="argmax"`` skips 2-3 and takes the most probable code.
 
-    The critic overrides the policy's own pick - the most probable code and the greedy action
-    under it - only when its choice's Q is higher by more than ``q_margin`` (in the return's
-    units): where the critic ties actions up to its noise (deterministic FrozenLake, where every
-    safe action is worth the goal while time is left), its argmax is a coin flip and the policy
-    knows the way.
+    Where the critic may go beyond the policy (issue 30): with discrete actions, an action
+    other than the guided policy's greedy one under its code is scored by a lower bound, its Q
+    less ``twin_margin`` times |Q_1 - Q_2|, the disagreement of the twin critics there - an
+    ensemble's measure of how little the data pins that Q down. So the critic takes an action
+    the policy would not where the data shows it is better, and keeps the policy's proposal
+    where it ties actions up to its noise (deterministic FrozenLake, where every safe action is
+    worth the goal while time is left and its plain argmax bumped into walls). ``q_margin``
+    (0 by default) adds a fixed lead, in the return's units, to the policy's own pick (the most
+    probable code and the greedy action under it).
 
     ``settings`` (:class:`d2t2.config.ActorConfig`, the experiment's ``actor:`` section as the
-    bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select`` and ``q_margin``.
+    bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select``, ``q_margin`` and
+    ``twin_margin``.
     """
 
     def __init__(

@@ -50,7 +50,8 @@ def _actor_flag(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help=(
             "ours: a steering actor setting over the bundle's (repeatable; select, min_prob, "
-            "action_min_prob, q_margin), e.g. --actor q_margin=0.02; nothing is retrained"
+            "action_min_prob, q_margin, twin_margin), e.g. --actor twin_margin=2; nothing is "
+            "retrained"
         ),
     )
 

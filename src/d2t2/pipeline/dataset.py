@@ -108,6 +108,7 @@ def data_facts(
     """What the data decides about every stage (statistics over the training episodes)."""
     mean, std = dm.observation_stats()
     returns = store.episode_returns()[dm.train_episodes]
+    rewards = np.unique(store.rewards)
     return DataFacts(
         obs_dim=store.obs_dim,
         action_dim=store.action_dim,
@@ -121,6 +122,7 @@ def data_facts(
         return_spread=float(returns.max() - returns.min()) if returns.size else 0.0,
         return_min=float(returns.min()) if returns.size else 0.0,
         return_max=float(returns.max()) if returns.size else 0.0,
+        binary_rewards=bool(rewards.size == 2 and rewards[0] == 0 and rewards[1] > 0),
     )
 
 

@@ -54,6 +54,8 @@ class DataFacts:
     return_spread: float = 0.0  # max - min episode return over the training episodes
     return_min: float = 0.0  # the lowest and highest episode return of the training episodes
     return_max: float = 0.0
+    #: every reward is 0 or one positive value: a goal-reaching task (FrozenLake, PointMaze)
+    binary_rewards: bool = False
 
 
 def _positive(x: Any) -> bool:

@@ -49,6 +49,8 @@ list, and docs/results.md, the value check).
 Settings from the data (:meth:`ValueStage.settings_from_data`, issue 30). A user's dataset
 gets the settings FrozenLake's were chosen by, as rules on what the config and the data say,
 each only where the config leaves the key out (the run's params record the outcome):
+binary rewards (every reward 0 or one positive value: reaching a goal, FrozenLake and PointMaze)
+take the IQL paper's AntMaze temperature, ``beta`` 10, other rewards its locomotion one, 3;
 ``gamma`` 1 (the task's objective is the return within its time limit, FrozenLake) makes the
 critic time-aware (the optimum depends on the time left), its targets bounded by the training
 episodes' lowest and highest return (which assumes the data's best episode reaches the best
@@ -82,6 +84,9 @@ from d2t2.nn import MLP
 from d2t2.stages.common import DataFacts, StageModule, check_finite, fused_kernel
 
 EXP_ADV_MAX = 100.0
+#: IQL's actor temperature on locomotion and on its AntMaze (goal-reaching) tasks (Kostrikov et
+#: al. 2022, appendix B)
+BETA, GOAL_REACHING_BETA = 3.0, 10.0
 ACTOR_KINDS = ("gaussian", "deterministic")
 
 
@@ -220,12 +225,13 @@ class ValueStage(StageModule):
 
     @classmethod
     def settings_from_data(cls, configured: Mapping[str, Any], facts: DataFacts) -> dict:
-        """Settings from the data (module docstring): an undiscounted critic (``gamma`` 1)
+        """Settings from the data (module docstring): binary rewards take the IQL paper's
+        goal-reaching ``beta``; an undiscounted critic (``gamma`` 1)
         sees the time left (``time_aware``), learns every transition at every time
         (``time_relabel``, after ``time_aware``) and bounds its targets by the training
         episodes' return range (``return_min`` / ``return_max``); each only where the config
         does not set it."""
-        rules: dict[str, Any] = {}
+        rules: dict[str, Any] = {"beta": GOAL_REACHING_BETA if facts.binary_rewards else BETA}
         if float(configured.get("gamma", 0.99)) == 1.0:
             rules["time_aware"] = True
             if facts.return_max > facts.return_min:
