@@ -157,9 +157,10 @@ class SteeringActor(Actor):
         q1, q2 = self.value.twin_q_values(observations, timesteps, previous)  # one forward
         # every action but the policy's pick is scored by a lower bound: its Q less
         # twin_margin times the twin critics' disagreement there (what the data leaves open)
-        q = torch.minimum(q1, q2) - self.twin_margin * (q1 - q2).abs()
+        q_min = torch.minimum(q1, q2)
+        q = q_min - self.twin_margin * (q1 - q2).abs()
         rows = torch.arange(len(q))
-        q[rows, greedy] = torch.minimum(q1, q2)[rows, greedy] + bonus
+        q[rows, greedy] = q_min[rows, greedy] + bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 

@@ -119,7 +119,6 @@ def data_facts(
         context_length=int(context_length),
         max_timestep=int(store.episode_lengths.max()) + 1,
         horizon=int(time_limit or store.episode_lengths.max()),
-        return_spread=float(returns.max() - returns.min()) if returns.size else 0.0,
         return_min=float(returns.min()) if returns.size else 0.0,
         return_max=float(returns.max()) if returns.size else 0.0,
         binary_rewards=bool(rewards.size == 2 and rewards[0] == 0 and rewards[1] > 0),

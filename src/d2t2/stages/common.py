@@ -51,11 +51,14 @@ class DataFacts:
     context_length: int  # data.context_length, the one window length
     max_timestep: int  # longest episode + 1
     horizon: int = 0  # the evaluation env's time limit, else the longest episode
-    return_spread: float = 0.0  # max - min episode return over the training episodes
     return_min: float = 0.0  # the lowest and highest episode return of the training episodes
     return_max: float = 0.0
     #: every reward is 0 or one positive value: a goal-reaching task (FrozenLake, PointMaze)
     binary_rewards: bool = False
+
+    @property
+    def return_spread(self) -> float:
+        return self.return_max - self.return_min
 
 
 def _positive(x: Any) -> bool:

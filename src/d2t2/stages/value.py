@@ -226,11 +226,10 @@ class ValueStage(StageModule):
     @classmethod
     def settings_from_data(cls, configured: Mapping[str, Any], facts: DataFacts) -> dict:
         """Settings from the data (module docstring): binary rewards take the IQL paper's
-        goal-reaching ``beta``; an undiscounted critic (``gamma`` 1)
-        sees the time left (``time_aware``), learns every transition at every time
-        (``time_relabel``, after ``time_aware``) and bounds its targets by the training
-        episodes' return range (``return_min`` / ``return_max``); each only where the config
-        does not set it."""
+        goal-reaching ``beta``; an undiscounted critic (``gamma`` 1) sees the time left
+        (``time_aware``), learns every transition at every time (``time_relabel``, which
+        follows ``time_aware``) and bounds its targets by the training episodes' return range
+        (``return_min`` / ``return_max``); each only where the config does not set it."""
         rules: dict[str, Any] = {"beta": GOAL_REACHING_BETA if facts.binary_rewards else BETA}
         if float(configured.get("gamma", 0.99)) == 1.0:
             rules["time_aware"] = True
