@@ -1,4 +1,5 @@
-"""MLflow helpers for tests: a migrated empty database to copy, and a real ``mlflow server``.
+"""MLflow helpers for tests: a migrated empty database to copy, a real ``mlflow server``, and
+MLflow's scoring server for a registered model (``mlflow models serve``).
 
 A new sqlite database costs MLflow seconds of schema migrations; tests copy one made once.
 The server is a subprocess on 127.0.0.1 with a sqlite backend and served artifacts (the
@@ -66,9 +67,7 @@ def start_server(root: Path, template_db: Path | None = None, timeout: float = 3
     if template_db is not None:
         shutil.copyfile(template_db, database)
     port = free_port()
-    mlflow_bin = Path(sys.executable).with_name("mlflow")
-    command = [
-        str(mlflow_bin) if mlflow_bin.exists() else "mlflow",
+    arguments = [
         "server",
         "--backend-store-uri",
         f"sqlite:///{database}",
@@ -82,30 +81,68 @@ def start_server(root: Path, template_db: Path | None = None, timeout: float = 3
         "--workers",
         "1",
     ]
-    log = root / "server.log"
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env["MLFLOW_DISABLE_TELEMETRY"] = "true"
+    server = spawn_mlflow(root, arguments, env, port, root / "server.log")
+    return wait_until_healthy(server, timeout)
+
+
+def start_model_server(
+    root: Path, model_uri: str, tracking_uri: str, timeout: float = 300
+) -> MlflowServer:
+    """``mlflow models serve -m MODEL_URI --env-manager local`` on 127.0.0.1 (the scoring
+    server: ``/ping``, ``/invocations``), reading the registry at ``tracking_uri``."""
+    root.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    arguments = ["models", "serve", "-m", model_uri, "--env-manager", "local"]
+    arguments += ["--host", "127.0.0.1", "--port", str(port)]
+    # MLflow downloads the version into a temporary folder: one under ``root``
+    (root / "tmp").mkdir(exist_ok=True)
+    env = {
+        **os.environ,
+        "MLFLOW_TRACKING_URI": tracking_uri,
+        "TMPDIR": str(root / "tmp"),
+        # one torch thread, as conftest gives the tests' own process: the policy's tensors are
+        # tiny, and on a busy 2-core machine torch's default threads made each request 2-10x
+        # slower (docs/deploy.md, "Serving a registered model over REST")
+        "OMP_NUM_THREADS": "1",
+    }
+    server = spawn_mlflow(root, arguments, env, port, root / "serve.log")
+    return wait_until_healthy(server, timeout, "/ping")
+
+
+def spawn_mlflow(
+    root: Path, arguments: list[str], env: dict[str, str], port: int, log: Path
+) -> MlflowServer:
+    """``mlflow ARGUMENTS`` in its own process group (so :meth:`MlflowServer.stop` ends its
+    workers too), its output in ``log``."""
+    mlflow_bin = Path(sys.executable).with_name("mlflow")
+    command = [str(mlflow_bin) if mlflow_bin.exists() else "mlflow", *arguments]
     process = subprocess.Popen(
         command,
         stdout=log.open("wb"),
         stderr=subprocess.STDOUT,
         cwd=root,
-        env=env,
+        env={**env, "MLFLOW_DISABLE_TELEMETRY": "true"},
         start_new_session=True,
     )
-    server = MlflowServer(f"http://127.0.0.1:{port}", process, log)
+    return MlflowServer(f"http://127.0.0.1:{port}", process, log)
+
+
+def wait_until_healthy(server: MlflowServer, timeout: float, path: str = "/health") -> MlflowServer:
+    """``server`` once ``path`` answers 200; stopped, with the end of its log, if it exits or
+    does not answer within ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"mlflow server exited early:\n{log.read_text()[-3000:]}")
+        if server.process.poll() is not None:
+            raise RuntimeError(f"mlflow exited early:\n{server.log.read_text()[-3000:]}")
         try:
-            with urllib.request.urlopen(server.url + "/health", timeout=2) as response:
+            with urllib.request.urlopen(server.url + path, timeout=2) as response:
                 if response.status == 200:
                     return server
         except OSError:
             time.sleep(0.3)
     server.stop()
-    raise RuntimeError(f"mlflow server did not answer /health:\n{log.read_text()[-3000:]}")
+    raise RuntimeError(f"mlflow did not answer {path}:\n{server.log.read_text()[-3000:]}")
 
 
 class CuttableProxy:

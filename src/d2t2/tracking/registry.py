@@ -166,24 +166,20 @@ PREDICT_HELP = (
 
 
 def _signature(spaces):
+    """The output's schema only. With an input schema MLflow checks and converts every predict
+    input before d2t2 sees it, and gets histories wrong: it drops keys it does not know (a
+    ``timesteps`` is ignored, not refused), fills a batch's t = 0 history that leaves out
+    ``actions`` with a NaN it then refuses, and answers a refused input with the input's whole
+    repr over many lines. :func:`d2t2.serving.parse_histories` checks the input instead, each
+    problem one line (docs/tracking.md, "Predicting with it")."""
     from mlflow.models import ModelSignature
-    from mlflow.types import ColSpec, DataType, Schema, TensorSpec
-    from mlflow.types.schema import Array
+    from mlflow.types import Schema, TensorSpec
 
-    matrix = Array(Array(DataType.double))
     if spaces.discrete_actions:
-        actions, output = Array(DataType.long), TensorSpec(np.dtype(np.int64), (-1,))
+        output = TensorSpec(np.dtype(np.int64), (-1,))
     else:
-        actions = matrix
         output = TensorSpec(np.dtype(np.float32), (-1, spaces.action_dim))
-    inputs = Schema(
-        [
-            ColSpec(matrix, "observations"),
-            ColSpec(actions, "actions", required=False),
-            ColSpec(Array(DataType.double), "rewards", required=False),
-        ]
-    )
-    return ModelSignature(inputs=inputs, outputs=Schema([output]))
+    return ModelSignature(inputs=None, outputs=Schema([output]))
 
 
 def _logged_files(client, model_id: str, path: str | None = None) -> list[str]:
