@@ -212,9 +212,11 @@ def test_the_critic_overrides_the_policys_pick_only_where_its_twin_critics_agree
     assert _act(_Guidance(**kw), q, disagreement=[0.0, 0.0, 3.0])[0] == [0, 0]
     # by 0.5 they agree enough: 2 - 0.5 > 1
     assert _act(_Guidance(**kw), q, disagreement=[0.0, 0.0, 0.5])[0] == [2, 2]
-    # the policy's own proposal is never discounted, however uncertain
-    assert _act(_Guidance(**kw), q, disagreement=[5.0, 0.0, 0.5])[0] == [2, 2]
-    assert _act(_Guidance(**kw), [1.0, 0.5, 0.9], disagreement=[5.0, 0.0, 0.0])[0] == [0, 0]
+    # the pick's own band counts too: its upper bound 1 + 0.6 is above action 2's 2 - 0.5
+    assert _act(_Guidance(**kw), q, disagreement=[0.6, 0.0, 0.5])[0] == [0, 0]
+    assert _act(_Guidance(**kw), q, disagreement=[0.4, 0.0, 0.5])[0] == [2, 2]
+    # without the margin the critic's plain argmax of min(Q_1, Q_2)
+    assert _act(_Guidance(**guidance), q, disagreement=[5.0, 0.0, 3.0])[0] == [2, 2]
 
 
 def _policy_losses(advantages, stats, **weighting):

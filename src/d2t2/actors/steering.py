@@ -31,10 +31,11 @@ class SteeringActor(Actor):
     4. the best-scoring code (ties to the more probable one) becomes step t's token, its action
        the action. ``select="argmax"`` skips 2-3 and takes the most probable code.
 
-    Where the critic may go beyond the policy (issue 30): with discrete actions, an action
-    other than the guided policy's greedy one under its code is scored by a lower bound, its Q
-    less ``twin_margin`` times |Q_1 - Q_2|, the disagreement of the twin critics there - an
-    ensemble's measure of how little the data pins that Q down. So the critic takes an action
+    Where the critic may go beyond the policy (issue 30): with discrete actions each Q gets a
+    band of ``twin_margin`` times |Q_1 - Q_2|, the disagreement of the twin critics there - an
+    ensemble's measure of how little the data pins that Q down - and an action other than the
+    guided policy's greedy one under its code is taken only if its lower bound, Q less the band,
+    is above the greedy action's upper bound, Q plus its band. So the critic takes an action
     the policy would not where the data shows it is better, and keeps the policy's proposal
     where it ties actions up to its noise (deterministic FrozenLake, where every safe action is
     worth the goal while time is left and its plain argmax bumped into walls). ``q_margin``
@@ -155,12 +156,12 @@ class SteeringActor(Actor):
         greedy = probs.argmax(-1)
         plausible[torch.arange(len(probs)), greedy] = True
         q1, q2 = self.value.twin_q_values(observations, timesteps, previous)  # one forward
-        # every action but the policy's pick is scored by a lower bound: its Q less
-        # twin_margin times the twin critics' disagreement there (what the data leaves open)
-        q_min = torch.minimum(q1, q2)
-        q = q_min - self.twin_margin * (q1 - q2).abs()
+        # the twin critics' disagreement bounds each Q: another action must be better at its
+        # lower bound than the policy's pick at its upper one (what the data leaves open)
+        q_min, spread = torch.minimum(q1, q2), self.twin_margin * (q1 - q2).abs()
+        q = q_min - spread
         rows = torch.arange(len(q))
-        q[rows, greedy] = q_min[rows, greedy] + bonus
+        q[rows, greedy] = q_min[rows, greedy] + spread[rows, greedy] + bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 
