@@ -190,9 +190,10 @@ class ActorConfig:
     probable code); ``min_prob``: a code is a candidate from this probability under g_zeta (the
     most probable always is); ``action_min_prob``: discrete actions, the critic picks among the
     actions the guided policy gives at least this (0: every action, 1: its greedy one only);
-    ``twin_margin``: discrete actions, an action other than the guided policy's greedy one is
-    scored by its Q less this many times the twin critics' disagreement on it (the critic goes
-    beyond the policy where the data pins Q down; issue 30, docs/methods.md);
+    ``twin_margin``: discrete actions, each Q gets a band of this many times the twin critics'
+    disagreement on it, and an action other than the guided policy's greedy one is taken only
+    if its lower bound beats the greedy action's upper bound (the critic goes beyond the policy
+    where the data pins Q down; issue 30, docs/methods.md);
     ``q_margin``: the critic overrides the policy's own pick only by more than this (the
     return's units)."""
 
