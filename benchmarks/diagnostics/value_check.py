@@ -3,8 +3,8 @@
     python benchmarks/diagnostics/value_check.py TASK P [SEEDS] [key=value ...] [--quick]
 
 TASK is a FrozenLake task of ``benchmarks/methods.py`` (``frozenlake``, ``frozenlake-weak``,
-``frozenlake-mixture``), P the intended-move probability. For each seed it loads the IQL value
-stage of that seed's dataset as ``benchmarks/methods.py`` trains it (training it if it is not
+``frozenlake-mixture``, ``frozenlake-stationary``), P the intended-move probability. For each
+seed it loads the IQL value stage of that seed's dataset as ``benchmarks/methods.py`` trains it (training it if it is not
 cached under ``$D2T2_HOME``, default /tmp/d2t2-bench) and evaluates *exactly*, on the true
 model, the success probability within 100 steps of
 
