@@ -79,6 +79,20 @@ def test_time_relabelled_critic_trains_at_every_time_of_the_horizon():
     assert torch.all(x[:, -1] == 0) and torch.all(done == 1)
 
 
+def test_twin_q_values_are_both_critics_for_every_action_and_none_past_the_horizon():
+    torch.manual_seed(0)
+    stage = ValueStage(3, 4, True, hidden_dim=8, time_aware=True, horizon=5).eval()
+    obs, steps = torch.randn(6, 3), torch.tensor([0, 1, 2, 3, 4, 5])
+    q1, q2 = stage.twin_q_values(obs, steps)
+    assert q1.shape == q2.shape == (6, 4) and not torch.equal(q1, q2)
+    for a in range(4):
+        actions = torch.full((6,), a)
+        torch.testing.assert_close(stage.q_value(obs, actions, steps), torch.minimum(q1, q2)[:, a])
+    assert torch.all(q1[-1] == 0) and torch.all(q2[-1] == 0)  # t = horizon: no time left
+    with pytest.raises(ValueError, match="twin_q_values needs discrete actions"):
+        ValueStage(3, 2, False, hidden_dim=8).twin_q_values(obs)
+
+
 class _Hp(dict):
     __getattr__ = dict.__getitem__
 

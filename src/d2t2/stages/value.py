@@ -357,28 +357,20 @@ class ValueStage(StageModule):
         return q if done is None else torch.where(done, torch.zeros_like(q), q)
 
     @torch.no_grad()
-    def q_values(
-        self,
-        observations: torch.Tensor,
-        timesteps: torch.Tensor | None = None,
-        previous: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Discrete actions: min_i Q_target_i(s, a[, t]) for every action a at once (B, n), in
-        reward units (one forward of each critic; :meth:`q_value` column by column)."""
-        return torch.minimum(*self.twin_q_values(observations, timesteps, previous))
-
-    @torch.no_grad()
     def twin_q_values(
         self,
         observations: torch.Tensor,
         timesteps: torch.Tensor | None = None,
         previous: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Discrete actions: Q_target_1 and Q_target_2 (each (B, n), reward units). Their
-        difference is the twin critics' disagreement, the ensemble's measure of how little the
-        data pins Q(s, a) (the steering actor's ``twin_margin``)."""
+        """Discrete actions: Q_target_1 and Q_target_2 for every action at once (each (B, n),
+        reward units; one forward of each critic, :meth:`q_value` is their minimum column by
+        column). Their difference is the twin critics' disagreement, the ensemble's measure of
+        how little the data pins Q(s, a) (the steering actor's ``twin_margin``)."""
         if not self.discrete:
-            raise ValueError("q_values needs discrete actions; use q_value(observations, actions)")
+            raise ValueError(
+                "twin_q_values needs discrete actions; use q_value(observations, actions)"
+            )
         x = self._critic_input(self._state(observations, previous), timesteps)
         scale = self.hparams.reward_scale
         q1, q2 = self.q_target.q1(x) / scale, self.q_target.q2(x) / scale
