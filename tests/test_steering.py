@@ -263,16 +263,14 @@ def test_advantage_weighted_policy_weights_each_step_by_its_standardised_advanta
     torch.testing.assert_close(weighted, plain * 7.0)
 
 
-def test_tailgate_steering_weights_its_policy_and_a_method_without_a_critic_cannot():
+def test_tailgate_ours_has_no_settings_of_its_own_and_a_method_without_a_critic_cannot_weight():
+    """issue 31: ours on Tailgate reads IQL's critic and proposes from a Gaussian head (the
+    policy stage's rule for the steering actor on continuous actions); no per-d_mark setting."""
+    iql = load_experiment("tailgate-iql").stages["value"].params
     for method in ("d2t2-steer-n", "d2t2-steer"):
         cfg = load_experiment(f"tailgate-{method}")
-        policy = cfg.stages["policy"].params
-        assert cfg.method == method and policy["weighting"] == "advantage"
-        assert policy["adv_beta"] == 0.5
-        # ours reads a one-step critic; IQL on the same task keeps its own expectile
-        assert cfg.stages["value"].params["expectile"] == 0.5
-        assert cfg.stages["value"].params["previous_observation"] is True
-    iql = load_experiment("tailgate-iql").stages["value"].params
+        assert cfg.method == method and cfg.stages["value"].params == iql
+        assert "weighting" not in cfg.stages["policy"].params
     assert iql["expectile"] == 0.7 and iql["previous_observation"] is True
     with pytest.raises(ConfigError, match="weighting=advantage reads the value stage"):
         load_experiment("tailgate-bc", {"stages.policy.params.weighting": "advantage"})

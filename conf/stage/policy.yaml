@@ -8,6 +8,5 @@ params:
   dropout: 0.1
   lr: 0.001
   warmup_steps: 50
-  action_loss: mse
 trainer:
   max_steps: 500

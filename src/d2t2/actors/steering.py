@@ -26,15 +26,17 @@ class SteeringActor(Actor):
        the action that pursues it, never V(target), which rewards a lucky target. With discrete
        actions, a is the best-Q action among those the guided policy gives probability >=
        ``action_min_prob`` under that code (its greedy action always; 0: every action, 1: the
-       greedy one only): the policy proposes, the critic picks; with continuous ones, the
-       policy's action;
+       greedy one only): the policy proposes, the critic picks. With continuous ones, a is
+       the best-Q action among the Gaussian head's mean and ``proposals`` actions around it
+       where the head's log-likelihood is at most ``proposal_floor`` below its mode's (issue
+       31; with the deterministic head, the mean);
     4. the best-scoring code (ties to the more probable one) becomes step t's token, its action
        the action. ``select="argmax"`` skips 2-3 and takes the most probable code.
 
-    Where the critic may go beyond the policy (issue 30): with discrete actions each Q gets a
-    band of ``twin_margin`` times |Q_1 - Q_2|, the disagreement of the twin critics there - an
-    ensemble's measure of how little the data pins that Q down - and an action other than the
-    guided policy's greedy one under its code is taken only if its lower bound, Q less the band,
+    Where the critic may go beyond the policy (issue 30): each Q gets a band of ``twin_margin``
+    times |Q_1 - Q_2|, the disagreement of the twin critics there - an ensemble's measure of
+    how little the data pins that Q down - and an action other than the guided policy's greedy
+    one (continuous: its mean) under its code is taken only if its lower bound, Q less the band,
     is above the greedy action's upper bound, Q plus its band. So the critic takes an action
     the policy would not where the data shows it is better, and keeps the policy's proposal
     where it ties actions up to its noise (deterministic FrozenLake, where every safe action is
@@ -43,8 +45,8 @@ class SteeringActor(Actor):
     probable code and the greedy action under it).
 
     ``settings`` (:class:`d2t2.config.ActorConfig`, the experiment's ``actor:`` section as the
-    bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select``, ``q_margin`` and
-    ``twin_margin``.
+    bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select``, ``q_margin``,
+    ``twin_margin``, ``proposals`` and ``proposal_floor``.
     """
 
     def __init__(
@@ -81,6 +83,14 @@ class SteeringActor(Actor):
         self.select = settings.select
         self.q_margin = float(settings.q_margin)
         self.twin_margin = float(settings.twin_margin)
+        # the proposals' offsets from the head's mean in standard deviations: fixed, so acting
+        # is deterministic (in-process, in serving, across runs) without a random state
+        stochastic = not self.discrete and getattr(policy, "stochastic", False)
+        self.offsets = proposal_offsets(
+            int(settings.proposals) if stochastic else 0,
+            int(hp.action_dim),
+            float(settings.proposal_floor),
+        )
         #: the chosen code's index per row at the last step (diagnostics)
         self.chosen: torch.Tensor | None = None
 
@@ -137,8 +147,7 @@ class SteeringActor(Actor):
         if self.discrete:
             actions, q = self._plausible_actions(window, *states, bonus)
         else:
-            actions = self.policy.predict_action(window)  # (M, A)
-            q = self.value.q_value(states[0], actions, *states[1:]) + bonus  # (M,)
+            actions, q = self._proposed_actions(window, *states, bonus)
         # ties (several codes that make the same action) go to the more probable code
         table = torch.full((B, C), float("-inf"))
         table[rows, codes] = q + 1e-6 * probs[rows, codes]
@@ -165,8 +174,50 @@ class SteeringActor(Actor):
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 
+    def _proposed_actions(self, window, observations, timesteps, previous, bonus):
+        """Continuous actions: per candidate, the best-Q action among the head's mean and the
+        proposals (:func:`proposal_offsets`), banded as :meth:`_plausible_actions` bands the
+        discrete ones (the mean in the greedy action's place, ahead by ``bonus``). One forward
+        of the policy for every candidate and one of the critics for every proposal. Returns
+        actions (M, A) in the dataset's units and their scores (M,)."""
+        policy = self.policy
+        if len(self.offsets) == 1:  # the mean only (the deterministic head, or proposals 0)
+            actions = policy.predict_action(window)
+            return actions, self.value.q_value(observations, actions, timesteps, previous) + bonus
+        mean, std = policy.action_gaussian(window)  # (M, A) each, in [-1, 1] units
+        M, P = len(mean), len(self.offsets)
+        proposed = (mean[:, None] + std[:, None] * self.offsets).clamp(-1.0, 1.0)  # (M, P, A)
+        proposed = policy.action_scaling.denormalize(proposed)
+        q1, q2 = self.value.twin_q_value(
+            observations.repeat_interleave(P, 0),
+            proposed.reshape(M * P, -1),
+            timesteps.repeat_interleave(P, 0),
+            previous.repeat_interleave(P, 0),
+        )
+        q1, q2 = q1.reshape(M, P), q2.reshape(M, P)
+        q_min, spread = torch.minimum(q1, q2), self.twin_margin * (q1 - q2).abs()
+        q = q_min - spread
+        q[:, 0] = q_min[:, 0] + spread[:, 0] + bonus  # offset 0: the head's mean
+        best_q, best = q.max(-1)
+        return proposed[torch.arange(M), best], best_q
+
     def record(self, actions: torch.Tensor, timesteps: torch.Tensor, rewards: np.ndarray) -> None:
         self.history.set("actions", actions)
 
 
-__all__ = ["SteeringActor"]
+def proposal_offsets(count: int, action_dim: int, floor: float) -> torch.Tensor:
+    """(1 + count, action_dim) offsets in standard deviations: zero (the head's mean) first,
+    then ``count`` draws of a standard normal from a fixed seed, those whose log-likelihood is
+    more than ``floor`` below the mode's (|z|^2 / 2 > floor) pulled in onto the floor (so a
+    wide action space gets directions, not rejections)."""
+    zero = torch.zeros(1, action_dim)
+    if not count:
+        return zero
+    z = torch.randn(count, action_dim, generator=torch.Generator().manual_seed(0))
+    radius = z.norm(dim=-1, keepdim=True)
+    limit = (2.0 * floor) ** 0.5
+    z = torch.where(radius > limit, z * limit / radius.clamp(min=1e-12), z)
+    return torch.cat([zero, z])
+
+
+__all__ = ["SteeringActor", "proposal_offsets"]

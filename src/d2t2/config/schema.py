@@ -178,6 +178,8 @@ class EvaluationConfig:
 
 
 ACTOR_SELECTS = ("q", "argmax")
+#: the critic scores (codes x proposals) actions per env and step: a bound on that forward
+MAX_PROPOSALS = 1024
 
 
 @dataclass
@@ -195,13 +197,21 @@ class ActorConfig:
     if its lower bound beats the greedy action's upper bound (the critic goes beyond the policy
     where the data pins Q down; issue 30, docs/methods.md);
     ``q_margin``: the critic overrides the policy's own pick only by more than this (the
-    return's units)."""
+    return's units);
+    ``proposals``: continuous actions with the policy's Gaussian head, the critic picks among
+    the head's mean and this many proposals per candidate code (issue 31; 0: the mean only);
+    ``proposal_floor``: they lie where the head's log-likelihood is at most this far below its
+    mode's (nats: 2 is two standard deviations in one dimension) - the analogue of
+    ``action_min_prob``; ``twin_margin`` bands them as it does discrete actions, the mean
+    taking the greedy action's place."""
 
     select: str = "q"
     min_prob: float = 0.05
     action_min_prob: float = 0.0
     q_margin: float = 0.0
     twin_margin: float = 1.0
+    proposals: int = 16
+    proposal_floor: float = 2.0
 
     def problems(self) -> dict[str, str]:
         out = {}
@@ -211,10 +221,15 @@ class ActorConfig:
             value = getattr(self, name)
             if not (_number(value) and 0.0 <= value <= 1.0):
                 out[name] = f"must be in [0, 1], got {value!r}"
-        for name in ("q_margin", "twin_margin"):
+        for name in ("q_margin", "twin_margin", "proposal_floor"):
             value = getattr(self, name)
             if not (_number(value) and value >= 0.0):
                 out[name] = f"must be >= 0, got {value!r}"
+        proposals = self.proposals
+        if not (isinstance(proposals, int) and not isinstance(proposals, bool)) or not (
+            0 <= proposals <= MAX_PROPOSALS
+        ):
+            out["proposals"] = f"must be an integer in [0, {MAX_PROPOSALS}], got {proposals!r}"
         return out
 
     def with_overrides(self, overrides: Mapping[str, Any], where: str = "actor") -> ActorConfig:

@@ -16,7 +16,7 @@ from d2t2.data.trajectories import Trajectories
 from d2t2.envs.make import make_env_fn
 from d2t2.errors import ConfigError
 from d2t2.home import arrays_digest, config_hash, file_lock
-from d2t2.stages.common import DataFacts
+from d2t2.stages.common import DataFacts, action_bounds
 
 
 def recipe_dataset_id(data: DataConfig) -> str:
@@ -109,6 +109,10 @@ def data_facts(
     mean, std = dm.observation_stats()
     returns = store.episode_returns()[dm.train_episodes]
     rewards = np.unique(store.rewards)
+    bounds = None
+    if not store.discrete_actions:
+        space = store.action_space
+        bounds = action_bounds(space.low, space.high, store.actions[dm.train_steps])
     return DataFacts(
         obs_dim=store.obs_dim,
         action_dim=store.action_dim,
@@ -122,6 +126,8 @@ def data_facts(
         return_min=float(returns.min()) if returns.size else 0.0,
         return_max=float(returns.max()) if returns.size else 0.0,
         binary_rewards=bool(rewards.size == 2 and rewards[0] == 0 and rewards[1] > 0),
+        action_low=None if bounds is None else bounds[0],
+        action_high=None if bounds is None else bounds[1],
     )
 
 

@@ -66,7 +66,7 @@ def stage_params(
     stage_cls = STAGES[stage_cfg.kind]
     budget_params, trainer_steps = stage_cls.budget(stage_cfg.trainer.max_steps)
     derived = stage_cls.params_from_data(facts, method, upstream)
-    ruled = stage_cls.settings_from_data(stage_cfg.params, facts)
+    ruled = stage_cls.settings_from_data(stage_cfg.params, facts, method)
     return {**derived, **ruled, **budget_params, **stage_cfg.params}, trainer_steps
 
 

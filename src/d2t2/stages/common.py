@@ -55,10 +55,59 @@ class DataFacts:
     return_max: float = 0.0
     #: every reward is 0 or one positive value: a goal-reaching task (FrozenLake, PointMaze)
     binary_rewards: bool = False
+    #: continuous actions: the bounds the networks map to [-1, 1] (:func:`action_bounds`);
+    #: None for discrete ones
+    action_low: list[float] | None = None
+    action_high: list[float] | None = None
 
     @property
     def return_spread(self) -> float:
         return self.return_max - self.return_min
+
+
+def action_bounds(space_low, space_high, actions: np.ndarray) -> tuple[list, list]:
+    """The per-column bounds continuous actions are scaled from to [-1, 1] in training: the
+    action space's where finite, else the data's own range (a column with no range gets width
+    2 around its value)."""
+    low = np.asarray(space_low, dtype=np.float64).reshape(-1)
+    high = np.asarray(space_high, dtype=np.float64).reshape(-1)
+    flat = np.asarray(actions, dtype=np.float64).reshape(len(actions), -1)
+    if flat.size:
+        low = np.where(np.isfinite(low), low, flat.min(0))
+        high = np.where(np.isfinite(high), high, flat.max(0))
+    else:
+        low, high = np.where(np.isfinite(low), low, -1.0), np.where(np.isfinite(high), high, 1.0)
+    flat_range = high - low <= 1e-8
+    low, high = np.where(flat_range, low - 1.0, low), np.where(flat_range, high + 1.0, high)
+    return low.tolist(), high.tolist()
+
+
+class ActionScaling(torch.nn.Module):
+    """Continuous actions to [-1, 1] and back: a = center + half_width * u (issue 31). The
+    tanh heads of the policy and of IQL's actor cover [-1, 1] only, and the critics train best
+    on inputs of order one. Identity when no bounds are given (discrete actions, stages saved
+    before issue 31); its tensors are not in the state dict, the bounds live in the stage's
+    hyperparameters (and so in every bundle). Bounds of [-1, 1] scale exactly by 1."""
+
+    def __init__(self, action_dim: int, low=None, high=None) -> None:
+        super().__init__()
+        self.identity = low is None or high is None
+        low_t = torch.full((action_dim,), -1.0) if self.identity else torch.as_tensor(low)
+        high_t = torch.full((action_dim,), 1.0) if self.identity else torch.as_tensor(high)
+        self.register_buffer("center", ((high_t + low_t) / 2).float(), persistent=False)
+        self.register_buffer("half_width", ((high_t - low_t) / 2).float(), persistent=False)
+
+    def normalize(self, actions: torch.Tensor) -> torch.Tensor:
+        """Raw actions (..., A) -> [-1, 1]."""
+        if self.identity:
+            return actions
+        return (actions - self.center) / self.half_width
+
+    def denormalize(self, actions: torch.Tensor) -> torch.Tensor:
+        """[-1, 1] (..., A) -> the dataset's units."""
+        if self.identity:
+            return actions
+        return self.center + self.half_width * actions
 
 
 def _positive(x: Any) -> bool:
@@ -229,10 +278,13 @@ class StageModule(L.LightningModule):
         return {"obs_dim": facts.obs_dim, "obs_mean": facts.obs_mean, "obs_std": facts.obs_std}
 
     @classmethod
-    def settings_from_data(cls, configured: Mapping[str, Any], facts: DataFacts) -> dict:
-        """Hyperparameters the config left out that a documented rule sets from the data and
-        the ones it did set (ValueStage: "Settings from the data"); the config always wins,
-        and the result is among the stage's recorded params. None by default."""
+    def settings_from_data(
+        cls, configured: Mapping[str, Any], facts: DataFacts, method: Any = None
+    ) -> dict:
+        """Hyperparameters the config left out that a documented rule sets from the data (and
+        the method, a :class:`d2t2.methods.Method`) and the ones it did set (ValueStage:
+        "Settings from the data"; PolicyStage: the action loss); the config always wins, and
+        the result is among the stage's recorded params. None by default."""
         return {}
 
     @classmethod

@@ -44,6 +44,7 @@ from d2t2.nn import KVCache
 from d2t2.stages.common import (
     ADVANTAGE_COLUMNS,
     PARAM_CHOICES,
+    ActionScaling,
     DataFacts,
     TransformerStage,
     advantage_stats,
@@ -69,6 +70,8 @@ class PolicyStage(TransformerStage):
         "conditioning_column",
         "cond_dim",
         "return_scale",
+        "action_low",
+        "action_high",
     )
 
     def __init__(
@@ -96,6 +99,8 @@ class PolicyStage(TransformerStage):
         obs_mean: Sequence[float] | None = None,
         obs_std: Sequence[float] | None = None,
         return_scale: float | None = None,
+        action_low: Sequence[float] | None = None,
+        action_high: Sequence[float] | None = None,
     ) -> None:
         super().__init__(obs_dim, grad_clip, obs_mean, obs_std, return_scale)
         if conditioning not in CONDITIONINGS:
@@ -116,6 +121,8 @@ class PolicyStage(TransformerStage):
         self.token = token
         self.column = conditioning_column or token.column
         self.discrete = discrete_actions
+        # continuous actions, as the tokens and the head see them: in [-1, 1] (issue 31)
+        self.action_scaling = ActionScaling(action_dim, action_low, action_high)
         self.model = self.build_transformer(
             action_dim,
             discrete_actions,
@@ -152,9 +159,23 @@ class PolicyStage(TransformerStage):
             "conditioning_column": method.training_column,
             "return_scale": facts.return_scale,
         }
+        if facts.action_low is not None:  # continuous actions (action_bounds)
+            params.update(action_low=facts.action_low, action_high=facts.action_high)
         if TOKENS[method.token].width == "latent":
             params["cond_dim"] = int(upstream["latent"].hparams.latent_dim)
         return params
+
+    @classmethod
+    def settings_from_data(
+        cls, configured: Mapping[str, Any], facts: DataFacts, method: Any = None
+    ) -> dict:
+        """``action_loss`` where the config is silent: ours' steering actor on continuous
+        actions picks among proposals of the Gaussian head (``"gaussian"``, issue 31); every
+        other policy keeps DT's squared error of the mean (``"mse"``)."""
+        if "action_loss" in configured:
+            return {}
+        steering = method is not None and method.actor == "steering"
+        return {"action_loss": "gaussian" if steering and not facts.discrete_actions else "mse"}
 
     @property
     def reads(self) -> tuple[str, ...]:
@@ -181,6 +202,10 @@ class PolicyStage(TransformerStage):
     def _batch_conditioning(self, batch) -> torch.Tensor | None:
         return None if self.column is None else self.normalize_conditioning(batch[self.column])
 
+    def _model_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Actions as the model reads and predicts them: indices, or scaled to [-1, 1]."""
+        return actions if self.discrete else self.action_scaling.normalize(actions)
+
     # --- model ---------------------------------------------------------------------------
 
     def forward(self, batch) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -190,7 +215,7 @@ class PolicyStage(TransformerStage):
             self.normalize_observations(batch["observations"]),
             batch["timesteps"],
             batch["mask"],
-            actions=batch["actions"],
+            actions=self._model_actions(batch["actions"]),
             cond=self._batch_conditioning(batch),
         )  # (B, K, C)
         return self._heads(h)
@@ -205,7 +230,8 @@ class PolicyStage(TransformerStage):
         return torch.tanh(out), log_std
 
     def _action(self, out: torch.Tensor) -> torch.Tensor:
-        return out.argmax(-1) if self.discrete else out
+        """The head's greedy action in the dataset's units."""
+        return out.argmax(-1) if self.discrete else self.action_scaling.denormalize(out)
 
     def step_losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Each step's action loss (B, K), advantage-weighted when ``weighting="advantage"``,
@@ -215,7 +241,7 @@ class PolicyStage(TransformerStage):
         if self.discrete:
             per_step = F.cross_entropy(out.transpose(1, 2), actions, reduction="none")  # (B, K)
         else:
-            actions = actions.reshape(out.shape)
+            actions = self._model_actions(actions.reshape(out.shape))
             if log_std is None:
                 per_step = ((out - actions) ** 2).mean(-1)
             else:
@@ -262,6 +288,20 @@ class PolicyStage(TransformerStage):
         logits, _ = self(batch)
         return torch.softmax(last_real(logits, batch["mask"]), -1)
 
+    @property
+    def stochastic(self) -> bool:
+        """Continuous actions with the Gaussian head (``action_loss="gaussian"``)."""
+        return self.log_std_head is not None
+
+    @torch.no_grad()
+    def action_gaussian(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Gaussian head's mean and std at each window's last real position, each (B, A),
+        in the model's [-1, 1] units (:attr:`action_scaling` maps them to the dataset's)."""
+        if not self.stochastic:
+            raise ValueError("action_gaussian needs continuous actions and action_loss='gaussian'")
+        mean, log_std = self(batch)
+        return last_real(mean, batch["mask"]), last_real(log_std, batch["mask"]).exp()
+
     def predict_step(self, batch, batch_idx):
         return self.predict_action(batch)
 
@@ -282,4 +322,4 @@ class PolicyStage(TransformerStage):
 
     @torch.no_grad()
     def append_action(self, cache: KVCache, actions: torch.Tensor, timesteps: torch.Tensor) -> None:
-        self.model.append_action(cache, actions, timesteps)
+        self.model.append_action(cache, self._model_actions(actions), timesteps)

@@ -81,7 +81,13 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from d2t2.nn import MLP
-from d2t2.stages.common import DataFacts, StageModule, check_finite, fused_kernel
+from d2t2.stages.common import (
+    ActionScaling,
+    DataFacts,
+    StageModule,
+    check_finite,
+    fused_kernel,
+)
 
 EXP_ADV_MAX = 100.0
 #: IQL's actor temperature on locomotion and on its AntMaze (goal-reaching) tasks (Kostrikov et
@@ -145,6 +151,8 @@ class ValueStage(StageModule):
         "action_dim",
         "discrete_actions",
         "horizon",
+        "action_low",
+        "action_high",
     )
     #: V(s_t), Q(s_t, a_t) and the steering targets G_t of eq. 4 relabelled with them
     produces = ("value", "q_value", "guidance_target")
@@ -174,6 +182,8 @@ class ValueStage(StageModule):
         return_max: float | None = None,
         obs_mean: Sequence[float] | None = None,
         obs_std: Sequence[float] | None = None,
+        action_low: Sequence[float] | None = None,
+        action_high: Sequence[float] | None = None,
     ) -> None:
         super().__init__(obs_dim, grad_clip, obs_mean, obs_std)
         if return_min is not None and return_max is not None and return_min >= return_max:
@@ -189,6 +199,8 @@ class ValueStage(StageModule):
         self.discrete = discrete_actions
         self.time_aware = bool(time_aware)
         self.reads_previous = bool(previous_observation)
+        # continuous actions, as the critics read them and the actor predicts them: in [-1, 1]
+        self.action_scaling = ActionScaling(action_dim, action_low, action_high)
         state_in = obs_dim * (2 if self.reads_previous else 1)
         critic_in = state_in + (1 if time_aware else 0)
         self.v_net = MLP(critic_in, 1, hidden_dim, n_hidden)
@@ -221,10 +233,17 @@ class ValueStage(StageModule):
             # IQL's beta assumes O(1) rewards per step: CORL's scale (a config may set its own)
             "reward_scale": corl_reward_scale(facts.return_spread, facts.horizon),
             "horizon": facts.horizon,
+            **(
+                {}  # discrete actions
+                if facts.action_low is None
+                else {"action_low": facts.action_low, "action_high": facts.action_high}
+            ),
         }
 
     @classmethod
-    def settings_from_data(cls, configured: Mapping[str, Any], facts: DataFacts) -> dict:
+    def settings_from_data(
+        cls, configured: Mapping[str, Any], facts: DataFacts, method: Any = None
+    ) -> dict:
         """Settings from the data (module docstring): binary rewards take the IQL paper's
         goal-reaching ``beta``; an undiscounted critic (``gamma`` 1) sees the time left
         (``time_aware``), learns every transition at every time (``time_relabel``, which
@@ -350,11 +369,31 @@ class ValueStage(StageModule):
         timesteps: torch.Tensor | None = None,
         previous: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """min_i Q_target_i(s, a[, t]) (B,) in reward units."""
+        """min_i Q_target_i(s, a[, t]) (B,) in reward units, for the actions (B[, A]) in the
+        dataset's units."""
+        return torch.minimum(*self.twin_q_value(observations, actions, timesteps, previous))
+
+    @torch.no_grad()
+    def twin_q_value(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q_target_1 and Q_target_2 of the given actions, each (B,) in reward units (their
+        minimum is :meth:`q_value`, their difference the twins' disagreement)."""
         x = self._critic_input(self._state(observations, previous), timesteps)
-        q = self.q_target(x, actions) / self.hparams.reward_scale
+        scale = self.hparams.reward_scale
+        q1, q2 = (q / scale for q in self.q_target.both(x, self._critic_actions(actions)))
         done = self._no_time_left(timesteps)
-        return q if done is None else torch.where(done, torch.zeros_like(q), q)
+        if done is None:
+            return q1, q2
+        return q1.masked_fill(done, 0.0), q2.masked_fill(done, 0.0)
+
+    def _critic_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Actions as the critics and the actor read them: indices, or scaled to [-1, 1]."""
+        return actions if self.discrete else self.action_scaling.normalize(actions)
 
     @torch.no_grad()
     def twin_q_values(
@@ -385,7 +424,8 @@ class ValueStage(StageModule):
         dist = self._actor_dist(self._state(observations, previous))
         if self.discrete:
             return dist.probs.argmax(-1)
-        return dist if isinstance(dist, torch.Tensor) else dist.mean
+        mean = dist if isinstance(dist, torch.Tensor) else dist.mean
+        return self.action_scaling.denormalize(mean)
 
     # --- losses (IQL) --------------------------------------------------------------------
 
@@ -395,8 +435,9 @@ class ValueStage(StageModule):
         next_n = self._state(batch["next_observations"], batch["observations"])
         rewards = batch["rewards"] * self.hparams.reward_scale
         done = batch["terminals"].float()
+        actions = self._critic_actions(batch["actions"])
         if not self.time_aware:
-            return obs_n, obs_n, batch["actions"], rewards, next_n, done
+            return obs_n, obs_n, actions, rewards, next_n, done
         horizon = int(self.hparams.horizon)
         if self.hparams.time_relabel and self.training:
             # a time-homogeneous transition is a sample of the dynamics at any time: train the
@@ -410,7 +451,7 @@ class ValueStage(StageModule):
         done = torch.maximum(done, (t + 1 >= horizon).float())
         x = self._critic_input(obs_n, t)
         next_x = self._critic_input(next_n, t + 1)
-        return obs_n, x, batch["actions"], rewards, next_x, done
+        return obs_n, x, actions, rewards, next_x, done
 
     def _v_loss(self, x, actions, v) -> tuple[torch.Tensor, torch.Tensor]:
         """Expectile regression of V (``v`` = V(x)) towards the target critics; returns (loss,
