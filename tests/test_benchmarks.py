@@ -148,6 +148,7 @@ QUICK_RUNS = {
     "train_speed.py": ([], "d2t2 fit"),
     "update_profile.py": ([], "| gambling-d2t2-steer-n | ValueStage |"),
     "windows.py": ([], "windows_per_s"),
+    "diagnostics/critic_mc.py": ([], "| 30 | 1 |"),
     "diagnostics/gambling_thesis.py": (["choice", "0", "dt,iql"], "choice seed 0 iql"),
     "diagnostics/more_episodes.py": (
         ["gambling", "choice", "BC,IQL", "--seeds", "0", "--episodes", "4"],

@@ -57,3 +57,28 @@ def test_the_config_wins_over_a_rule_and_a_user_dataset_gets_the_same_rules():
     params = value_params("frozenlake", {"stages.value.params.gamma": 0.99})
     assert params["beta"] == 10.0
     assert not {"time_aware", "time_relabel", "return_min", "return_max"} & set(params)
+
+
+def policy_params(task: str, method: str) -> dict:
+    cfg = load_experiment(f"{task}-{method}", SMALL[task])
+    data = prepare_data(cfg)
+    return stage_params("policy", cfg, data.facts, METHODS[method], {})[0]
+
+
+@pytest.mark.parametrize("task", ["tailgate", "frozenlake"])
+def test_ours_proposes_from_a_gaussian_head_on_continuous_actions_only(task):
+    """issue 31: the policy's action loss is a rule - the likelihood of a Gaussian head for ours
+    on continuous actions (its actor samples proposals from it), DT's squared error otherwise -
+    and continuous stages record the bounds their actions are scaled from."""
+    continuous = task == "tailgate"
+    ours, bc = policy_params(task, "d2t2-steer-n"), policy_params(task, "bc")
+    assert ours["action_loss"] == ("gaussian" if continuous else "mse")
+    assert bc["action_loss"] == "mse"
+    for params in (ours, bc, value_params(task)):
+        if continuous:  # Tailgate's accelerations are the env's [-1, 1] m/s^2
+            assert (params["action_low"], params["action_high"]) == ([-1.0], [1.0])
+        else:
+            assert "action_low" not in params and "action_high" not in params
+    cfg = load_experiment(f"{task}-d2t2-steer-n", {"stages.policy.params.action_loss": "mse"})
+    params = stage_params("policy", cfg, prepare_data(cfg).facts, METHODS["d2t2-steer-n"], {})[0]
+    assert params["action_loss"] == "mse"  # the config wins

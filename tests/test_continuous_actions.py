@@ -1,0 +1,188 @@
+"""Issue 31: continuous actions scaled to [-1, 1] from the dataset's bounds, and ours'
+propose-then-pick actor on them (SteeringActor with a Gaussian head)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from d2t2.actors import SteeringActor
+from d2t2.actors.steering import proposal_offsets
+from d2t2.config import ActorConfig, load_experiment
+from d2t2.errors import ConfigError
+from d2t2.stages import PolicyStage
+from d2t2.stages.common import ActionScaling, action_bounds
+from d2t2.stages.value import ValueStage
+from tests.batches import random_trajectories, window_batch
+
+
+def test_action_bounds_are_the_spaces_where_finite_else_the_datas_range():
+    actions = np.array([[0.5, -3.0, 7.0], [1.5, 2.0, 7.0]])
+    low, high = action_bounds([-2.0, -np.inf, -np.inf], [2.0, np.inf, np.inf], actions)
+    # a column without a range is widened to 2 around its value rather than divided by 0
+    assert low == [-2.0, -3.0, 6.0] and high == [2.0, 2.0, 8.0]
+
+
+def test_action_scaling_maps_the_bounds_to_plus_minus_one_and_back():
+    scaling = ActionScaling(2, [0.0, -4.0], [10.0, 4.0])
+    raw = torch.tensor([[0.0, -4.0], [10.0, 4.0], [5.0, 1.0]])
+    torch.testing.assert_close(
+        scaling.normalize(raw), torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.25]])
+    )
+    torch.testing.assert_close(scaling.denormalize(scaling.normalize(raw)), raw)
+    assert ActionScaling(2).normalize(raw) is raw  # no bounds: as they are (older stages)
+    assert "center" not in scaling.state_dict()  # the bounds live in the hyperparameters
+
+
+def _scaled_store(center: float, half_width: float):
+    store = random_trajectories(discrete=False, action_dim=1, n_episodes=6, length=6, seed=1)
+    first = store.observations[:, :1]
+    shape = np.tanh((first - first.mean()) / first.std())
+    return dataclasses.replace(store, actions=(center + half_width * shape).astype(np.float32))
+
+
+def test_a_policy_on_actions_outside_minus_one_one_learns_them_in_the_datasets_units():
+    """The tanh head covers [-1, 1]; on actions in [7, 13] (a state's function) it is trained
+    on the scaled actions and acts in the dataset's units."""
+    torch.manual_seed(0)
+    store = _scaled_store(10.0, 3.0)
+    batch = window_batch(store, 2)
+    hp = dict(obs_dim=3, action_dim=1, discrete_actions=False, conditioning="none")
+    hp.update(context_length=2, n_embd=32, n_layer=1, n_head=1, dropout=0.0, max_timestep=10)
+    policy = PolicyStage(**hp, action_low=[7.0], action_high=[13.0])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(300):
+        per_step, _ = policy.step_losses(batch)
+        loss = per_step[batch["mask"]].mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    policy.eval()
+    predicted = policy.predict_action(batch)
+    target = batch["actions"][:, -1]
+    assert predicted.min() >= 7.0 and predicted.max() <= 13.0
+    assert float((predicted - target).abs().mean()) < 0.5  # of a range of 6
+    # the same data without the bounds: a tanh head cannot leave [-1, 1]
+    unscaled = PolicyStage(**hp)
+    assert float(unscaled.predict_action(batch).abs().max()) <= 1.0
+
+
+def test_the_critic_and_iqls_actor_read_and_act_in_the_datasets_units():
+    value = ValueStage(3, 1, False, action_low=[7.0], action_high=[13.0])
+    obs, actions = torch.randn(5, 3), torch.tensor([[7.0], [8.5], [10.0], [11.0], [13.0]])
+    x = value._critic_input(value._state(obs, None), None)
+    expected = value.q_target(x, (actions - 10.0) / 3.0)
+    torch.testing.assert_close(value.q_value(obs, actions), expected)
+    acted = value.act(obs)
+    assert acted.min() >= 7.0 and acted.max() <= 13.0
+
+
+def test_proposal_offsets_are_fixed_within_the_floor_and_start_at_the_mean():
+    offsets = proposal_offsets(16, 3, 2.0)
+    assert offsets.shape == (17, 3) and offsets[0].abs().sum() == 0
+    assert float((0.5 * (offsets**2).sum(-1)).max()) <= 2.0 + 1e-5
+    torch.testing.assert_close(offsets, proposal_offsets(16, 3, 2.0))  # no random state
+    assert proposal_offsets(0, 3, 2.0).shape == (1, 3)
+    wide = proposal_offsets(64, 40, 0.5)  # 40 dimensions: directions, not rejections
+    assert wide.shape == (65, 40)
+
+
+class _Hp(dict):
+    __getattr__ = dict.__getitem__
+
+
+class _Guidance:
+    """Two codes in a 2-d state space; code 0 the most probable."""
+
+    codebook_head = True
+
+    def __init__(self, probs=(0.7, 0.3)):
+        self.probs = torch.tensor(probs)
+        self.code_valid = torch.ones(2, dtype=torch.bool)
+        self.hparams = _Hp(context_length=2)
+
+    def codes(self):
+        return torch.eye(2)
+
+    def code_probs(self, batch):
+        return self.probs.expand(batch["observations"].shape[0], -1)
+
+
+class _GaussianPolicy:
+    """One action dimension in [0, 4] (scaled from [-1, 1]); under code k the head's mean is
+    -0.5 + k (scaled) with std 0.2."""
+
+    column = "guidance_code"
+    stochastic = True
+
+    def __init__(self):
+        self.hparams = _Hp(
+            context_length=2, obs_dim=2, action_dim=1, discrete_actions=False, n_layer=1
+        )
+        self.action_scaling = ActionScaling(1, [0.0], [4.0])
+
+    def action_gaussian(self, window):
+        k = window["guidance_code"][:, -1].argmax(-1).float()
+        return (-0.5 + k)[:, None], torch.full((len(k), 1), 0.2)
+
+    def predict_action(self, window):
+        return self.action_scaling.denormalize(self.action_gaussian(window)[0])
+
+
+class _PeakedValue:
+    """Q(s, a) = -(a - peak)^2; the second twin critic above the first by ``disagreement``
+    per unit away from 1.0 (code 0's mean), below 2."""
+
+    def __init__(self, peak, disagreement=0.0):
+        self.peak, self.disagreement = peak, disagreement
+
+    def twin_q_value(self, observations, actions, timesteps=None, previous=None):
+        q = -((actions[:, 0] - self.peak) ** 2)
+        away = (actions[:, 0] - 1.0).abs() * (actions[:, 0] < 2.0)
+        return q, q + self.disagreement * away
+
+    def q_value(self, observations, actions, timesteps=None, previous=None):
+        return torch.minimum(*self.twin_q_value(observations, actions))
+
+
+def _act_continuous(value, **settings):
+    settings = ActorConfig(**{"twin_margin": 0.0, **settings})
+    actor = SteeringActor(_GaussianPolicy(), _Guidance(), value, num_envs=2, settings=settings)
+    actor.begin(np.ones(2, dtype=bool))
+    return actor.act(torch.zeros(2, 2), torch.zeros(2, dtype=torch.long)), actor
+
+
+def test_ours_proposes_around_the_gaussian_mean_and_the_critic_picks():
+    # code 0's mean is 1.0 in the dataset's units (scaled -0.5), std 0.4 there; Q peaks at 1.5
+    action, actor = _act_continuous(_PeakedValue(1.5))
+    offsets = proposal_offsets(16, 1, 2.0)[:, 0]
+    best = 1.0 + 0.4 * offsets[(1.0 + 0.4 * offsets - 1.5).abs().argmin()]
+    torch.testing.assert_close(action[:, 0], best.expand(2))
+    assert actor.chosen.tolist() == [0, 0]
+    # without proposals: the mean of the code whose mean Q values most (code 0's 1.0)
+    action, _ = _act_continuous(_PeakedValue(1.5), proposals=0)
+    torch.testing.assert_close(action[:, 0], torch.tensor([1.0, 1.0]))
+    # a peak out of both codes' support (2 std above code 1's mean of 3.0 is 3.8): the
+    # proposals stay within the floor, the critic takes code 1 and the highest of them
+    action, actor = _act_continuous(_PeakedValue(10.0))
+    assert actor.chosen.tolist() == [1, 1]
+    assert 3.0 < float(action[0, 0]) <= 3.8 + 1e-5  # |z| <= 2 std of 0.4
+
+
+def test_the_twin_band_keeps_the_gaussian_mean_where_the_critics_disagree():
+    # Q peaks at 1.5; the twin critics disagree 3 per unit away from 1.0 (code 0's mean)
+    action, _ = _act_continuous(_PeakedValue(1.5, disagreement=3.0), twin_margin=1.0)
+    torch.testing.assert_close(action[:, 0], torch.tensor([1.0, 1.0]))
+    # where they agree (0.1 per unit) the critic moves off the mean towards the peak
+    action, _ = _act_continuous(_PeakedValue(1.5, disagreement=0.1), twin_margin=1.0)
+    assert 1.2 < float(action[0, 0]) < 1.8
+
+
+def test_proposal_settings_are_checked():
+    with pytest.raises(ConfigError, match=r"actor\.proposals: must be an integer"):
+        load_experiment("tailgate-d2t2-steer-n", {"actor.proposals": -1})
+    with pytest.raises(ConfigError, match=r"actor\.proposal_floor: must be >= 0"):
+        load_experiment("tailgate-d2t2-steer-n", {"actor.proposal_floor": -0.5})
