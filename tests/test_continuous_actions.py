@@ -70,6 +70,27 @@ def test_a_policy_on_actions_outside_minus_one_one_learns_them_in_the_datasets_u
     assert float(unscaled.predict_action(batch).abs().max()) <= 1.0
 
 
+def test_mse_std_trains_the_mean_as_squared_error_does_and_the_std_by_likelihood():
+    """``action_loss="mse_std"``: the mean's gradient is the squared error's whatever the std
+    (the NLL's would be scaled by 1/std^2 per step), and only the std head sees the likelihood."""
+    torch.manual_seed(0)
+    store = _scaled_store(0.0, 0.8)
+    batch = window_batch(store, 2)
+    hp = dict(obs_dim=3, action_dim=1, discrete_actions=False, conditioning="none")
+    hp.update(context_length=2, n_embd=16, n_layer=1, n_head=1, dropout=0.0, max_timestep=10)
+    split = PolicyStage(**hp, action_loss="mse_std")
+    plain = PolicyStage(**hp, action_loss="mse")
+    plain.load_state_dict(split.state_dict(), strict=False)  # the same trunk and mean head
+    grads = {}
+    for name, policy in (("mse_std", split), ("mse", plain)):
+        per_step, _ = policy.step_losses(batch)
+        per_step[batch["mask"]].mean().backward()
+        grads[name] = policy.action_head.weight.grad.clone()
+    torch.testing.assert_close(grads["mse_std"], grads["mse"])
+    assert split.log_std_head.weight.grad.abs().sum() > 0
+    assert split.stochastic and not plain.stochastic
+
+
 def test_the_critic_and_iqls_actor_read_and_act_in_the_datasets_units():
     value = ValueStage(3, 1, False, action_low=[7.0], action_high=[13.0])
     obs, actions = torch.randn(5, 3), torch.tensor([[7.0], [8.5], [10.0], [11.0], [13.0]])
@@ -149,7 +170,8 @@ class _PeakedValue:
 
 
 def _act_continuous(value, **settings):
-    settings = ActorConfig(**{"twin_margin": 0.0, **settings})
+    # floor 2 (two standard deviations) unless said: room to see where the pick goes
+    settings = ActorConfig(**{"twin_margin": 0.0, "proposal_floor": 2.0, **settings})
     actor = SteeringActor(_GaussianPolicy(), _Guidance(), value, num_envs=2, settings=settings)
     actor.begin(np.ones(2, dtype=bool))
     return actor.act(torch.zeros(2, 2), torch.zeros(2, dtype=torch.long)), actor
@@ -170,6 +192,10 @@ def test_ours_proposes_around_the_gaussian_mean_and_the_critic_picks():
     action, actor = _act_continuous(_PeakedValue(10.0))
     assert actor.chosen.tolist() == [1, 1]
     assert 3.0 < float(action[0, 0]) <= 3.8 + 1e-5  # |z| <= 2 std of 0.4
+    # the default floor, 0.5 nats: one standard deviation
+    assert ActorConfig().proposal_floor == 0.5
+    action, _ = _act_continuous(_PeakedValue(10.0), proposal_floor=0.5)
+    assert 3.0 < float(action[0, 0]) <= 3.4 + 1e-5
 
 
 def test_the_twin_band_keeps_the_gaussian_mean_where_the_critics_disagree():

@@ -40,8 +40,9 @@ def actor_settings(item: str) -> dict:
     the bundle's), or positional ``q_margin:action_min_prob[:min_prob]`` with ``twin_margin``
     0, the actor the measurements before issue 30 screened (``min_prob`` the bundle's unless
     given)."""
-    if "=" in item:
-        return {k: float(v) for k, v in (pair.split("=", 1) for pair in item.split(":"))}
+    if "=" in item:  # integers stay integers (``proposals``)
+        pairs = (pair.split("=", 1) for pair in item.split(":"))
+        return {k: int(v) if v.lstrip("-").isdigit() else float(v) for k, v in pairs}
     values = [float(x) for x in item.split(":")]
     out = {"q_margin": values[0], "action_min_prob": values[1], "twin_margin": 0.0}
     return out if len(values) < 3 else {**out, "min_prob": values[2]}
@@ -56,7 +57,7 @@ def main() -> None:
     overrides = dict(kv.split("=", 1) for kv in sys.argv[5:])
     spec = methods.TASKS[task]
     experiment, extra = methods.experiment_of(spec["experiment"], "d2t2-steer-n")
-    rows = {}
+    rows, crashes = {}, {}
     for seed in seeds:
         base = methods.combo_overrides(task, condition, seed, overrides)
         result = run_pipeline(
@@ -67,16 +68,21 @@ def main() -> None:
             evaluate=False,
             register=False,
         )
-        rows[seed] = {}
+        rows[seed], crashes[seed] = {}, {}
         for setting in settings:
             actor = actor_settings(setting)
             metrics = methods.evaluate_combo(result.bundle_path, task, seed, QUICK, actor=actor)
             rows[seed][setting] = round(metrics.metrics[headline_score(task)], 3)
-        print(f"{task} {condition} seed {seed}: {rows[seed]}", flush=True)
+            if "crash_rate" in metrics.metrics:  # Tailgate
+                crashes[seed][setting] = round(metrics.metrics["crash_rate"], 3)
+        print(f"{task} {condition} seed {seed}: {rows[seed]} crashes {crashes[seed]}", flush=True)
     columns = list(next(iter(rows.values())))
     print("actor setting | " + " | ".join(columns))
     means = [sum(rows[s][c] for s in rows) / len(rows) for c in columns]
     print(f"mean over {len(rows)} seeds | " + " | ".join(f"{m:.3f}" for m in means))
+    if any(crashes.values()):
+        rates = [sum(crashes[s][c] for s in crashes) / len(crashes) for c in columns]
+        print(f"crash rate over {len(rows)} seeds | " + " | ".join(f"{r:.3f}" for r in rates))
 
 
 if __name__ == "__main__":

@@ -201,9 +201,11 @@ class ActorConfig:
     ``proposals``: continuous actions with the policy's Gaussian head, the critic picks among
     the head's mean and this many proposals per candidate code (issue 31; 0: the mean only);
     ``proposal_floor``: they lie where the head's log-likelihood is at most this far below its
-    mode's (nats: 2 is two standard deviations in one dimension) - the analogue of
-    ``action_min_prob``; ``twin_margin`` bands them as it does discrete actions, the mean
-    taking the greedy action's place."""
+    mode's (nats: 0.5 is one standard deviation, 2 two) - the analogue of ``action_min_prob``;
+    ``twin_margin`` bands them as it does discrete actions, the mean taking the greedy action's
+    place. 0.5 from the screen of docs/methods.md ("Continuous actions: propose, then pick"):
+    level with 1-2 on Tailgate, where the critic's pick is what keeps the car off the lead, and
+    the least loss on PointMaze, where picks further out are exploited."""
 
     select: str = "q"
     min_prob: float = 0.05
@@ -211,7 +213,7 @@ class ActorConfig:
     q_margin: float = 0.0
     twin_margin: float = 1.0
     proposals: int = 16
-    proposal_floor: float = 2.0
+    proposal_floor: float = 0.5
 
     def problems(self) -> dict[str, str]:
         out = {}

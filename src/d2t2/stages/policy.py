@@ -15,8 +15,11 @@ conditioning  token content (default column)               method
 
 Training maximises the likelihood of the dataset actions at every real step (Algorithm 2,
 line 4): cross-entropy for discrete actions; for continuous ones squared error of the tanh mean
-(``action_loss="mse"``, DT's choice) or the Gaussian negative log-likelihood
-(``action_loss="gaussian"``, a state-dependent diagonal std). ``weighting="advantage"`` (ours,
+(``action_loss="mse"``, DT's choice), the Gaussian negative log-likelihood
+(``action_loss="gaussian"``, a state-dependent diagonal std), or both apart
+(``action_loss="mse_std"``: the mean by squared error, the std by the likelihood of the data's
+actions around the mean held fixed - the NLL's own mean weighs each step by 1/std^2 and fits
+the low-noise steps at the others' cost; issue 31, docs/methods.md). ``weighting="advantage"`` (ours,
 docs/methods.md) weights each step's loss by ``min(exp(adv_beta * A), adv_max)``, A = Q(s_t, a_t)
 - V(s_t) from the value stage standardised over the training data: HIQL's advantage-weighted
 low-level policy, here conditioned on the step's steering code.
@@ -55,7 +58,9 @@ from d2t2.stages.common import (
 
 #: the token kinds of d2t2.methods.TOKENS (column, width, normalisation of each)
 CONDITIONINGS = tuple(TOKENS)
-ACTION_LOSSES = ("mse", "gaussian")
+ACTION_LOSSES = ("mse", "gaussian", "mse_std")
+#: the losses with a std head
+GAUSSIAN_LOSSES = ("gaussian", "mse_std")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -132,7 +137,7 @@ class PolicyStage(TransformerStage):
         self.action_head = nn.Linear(n_embd, action_dim)  # logits, or the pre-tanh mean
         self.log_std_head = (
             nn.Linear(n_embd, action_dim)
-            if not discrete_actions and action_loss == "gaussian"
+            if not discrete_actions and action_loss in GAUSSIAN_LOSSES
             else None
         )
         if weighting == "advantage":
@@ -244,10 +249,12 @@ class PolicyStage(TransformerStage):
             actions = self._model_actions(actions.reshape(out.shape))
             if log_std is None:
                 per_step = ((out - actions) ** 2).mean(-1)
-            else:
+            elif self.hparams.action_loss == "gaussian":
                 dist = torch.distributions.Normal(out, log_std.exp(), validate_args=False)
-                nll = -dist.log_prob(actions)
-                per_step = nll.sum(-1)
+                per_step = -dist.log_prob(actions).sum(-1)
+            else:  # mse_std
+                dist = torch.distributions.Normal(out.detach(), log_std.exp(), validate_args=False)
+                per_step = ((out - actions) ** 2).mean(-1) - dist.log_prob(actions).sum(-1)
         if self.hparams.weighting == "advantage":
             per_step = per_step * advantage_weights(
                 batch, self.adv_stats, self.hparams.adv_beta, self.hparams.adv_max
