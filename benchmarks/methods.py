@@ -1,7 +1,7 @@
 """Every method side by side on the same data and seeds (issue 9; docs/results.md).
 
     python benchmarks/methods.py run TASK [--conditions ...] [--seeds 0,1,2,3,4] [--workers 2]
-    python benchmarks/methods.py report TASK [--paired METHOD]
+    python benchmarks/methods.py report TASK [--paired METHOD] [--seeds 0,1,2,3,4] [--methods ...]
 
 ``run`` trains and evaluates, for every condition of TASK (FrozenLake's p, Tailgate's d_mark,
 PointMaze's maze) and every seed, each method on *one* dataset made with that seed: BC, DT
@@ -440,8 +440,13 @@ def cmd_report(args) -> None:
     if not files:
         sys.exit(f"no results under {RESULTS / 'methods' / args.task}: run `run {args.task}` first")
     rows = [json.loads(f.read_text()) for f in files]
+    if args.seeds:  # e.g. the seeds one run made, where older files hold more
+        wanted_seeds = {int(s) for s in args.seeds.split(",")}
+        rows = [r for r in rows if r["seed"] in wanted_seeds]
     conditions = [c for c in spec["conditions"] if any(r["condition"] == c for r in rows)]
     methods = [m for m in METHODS if any(m in r["methods"] for r in rows)]
+    if args.methods:
+        methods = [m for m in methods if m in args.methods.split(",")]
     summary: dict = {"task": args.task, "key": spec["key"], "conditions": {}}
     for c in conditions:
         at = [r for r in rows if r["condition"] == c]
@@ -692,6 +697,8 @@ def main() -> None:
     report = sub.add_parser("report", help="tables, plot and JSON from the results")
     report.add_argument("task", choices=sorted(TASKS))
     report.add_argument("--home", default="/tmp/d2t2-bench", help="where `run` made the datasets")
+    report.add_argument("--seeds", help="comma-separated: only these seeds' files")
+    report.add_argument("--methods", help="comma-separated: only these methods' rows")
     report.add_argument(
         "--paired",
         metavar="METHOD",

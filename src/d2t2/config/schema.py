@@ -205,7 +205,8 @@ class ActorConfig:
     ``twin_margin`` bands them as it does discrete actions, the mean taking the greedy action's
     place. 0.5 from the screen of docs/methods.md ("Continuous actions: propose, then pick"):
     level with 1-2 on Tailgate, where the critic's pick is what keeps the car off the lead, and
-    the least loss on PointMaze, where picks further out are exploited."""
+    3 points below the mean alone on PointMaze, where picks further out are exploited (smaller
+    floors lose less there and more on Tailgate)."""
 
     select: str = "q"
     min_prob: float = 0.05
