@@ -144,6 +144,7 @@ QUICK_RUNS = {
     "precision_probe.py": ([], "| 10 | 3 |"),
     "profile_run.py": (["gambling-bc"], "where the fits' time goes"),
     "run_time.py": ([], "| gambling-bc |"),
+    "serving_speed.py": ([], "tailgate, batch 4 in process: one at a time"),
     "smoke_time.py": (["gambling-bc"], "gambling-bc ("),
     "train_speed.py": ([], "d2t2 fit"),
     "update_profile.py": ([], "| gambling-d2t2-steer-n | ValueStage |"),

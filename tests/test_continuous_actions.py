@@ -212,3 +212,34 @@ def test_proposal_settings_are_checked():
         load_experiment("tailgate-d2t2-steer-n", {"actor.proposals": -1})
     with pytest.raises(ConfigError, match=r"actor\.proposal_floor: must be >= 0"):
         load_experiment("tailgate-d2t2-steer-n", {"actor.proposal_floor": -0.5})
+
+
+@pytest.mark.slow
+def test_served_histories_replay_together_as_they_would_one_at_a_time():
+    """Serving replays every history of a request in one batch (issue 33): the same actions
+    as replaying each alone, for histories of different lengths, through ours' proposals."""
+    from d2t2.actors.histories import History
+    from d2t2.bundle import load_bundle
+    from d2t2.data.sources import load_trajectories
+    from d2t2.pipeline import run_pipeline
+
+    result = run_pipeline(
+        "tailgate-d2t2-steer-n", {}, smoke=True, progress=False, evaluate=False, register=False
+    )
+    bundle = load_bundle(result.bundle_path)
+    assert bundle.modules["policy"].stochastic  # the Gaussian head: proposals are picked
+    store = load_trajectories(result.dataset_id)
+    histories = []
+    for episode, length in enumerate((1, 7, 3, 12)):
+        start = int(store.episode_starts[episode])
+        steps = slice(start, start + length)
+        histories.append(
+            History(
+                store.observations[steps],
+                store.actions[start : start + length - 1],
+                store.rewards[start : start + length - 1],
+            )
+        )
+    together = SteeringActor.history_actions(bundle, histories)
+    alone = np.concatenate([SteeringActor.history_actions(bundle, [h]) for h in histories])
+    np.testing.assert_allclose(together, alone, atol=1e-5)

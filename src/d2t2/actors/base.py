@@ -119,19 +119,31 @@ class Actor:
     @classmethod
     @torch.no_grad()
     def history_actions(cls, bundle, histories: Sequence[History]) -> np.ndarray:
-        """a_t of each served history: by default the actor replays each from its first step
-        (deterministic: the same choices as during the episode) and answers for the last."""
-        out = []
-        for h in histories:
-            actor = cls.from_bundle(bundle, 1)
-            actor.begin(np.ones(1, dtype=bool))
-            for t in range(h.observations.shape[0]):
-                step = torch.tensor([t])
-                action = actor.act(torch.from_numpy(h.observations[t : t + 1]), step)
-                if t < h.actions.shape[0]:
-                    actor.record(torch.as_tensor(h.actions[t : t + 1]), step, h.rewards[t : t + 1])
-            out.append(action.numpy()[0])
-        return np.stack(out)
+        """a_t of each served history: by default the actor replays them from their first
+        step (deterministic: the same choices as during the episode) and answers for each
+        one's last. All histories replay together, one row each, so a request of B histories
+        of T steps costs T batched steps rather than B x T single ones (issue 33): rows do not
+        interact, as in a vectorised evaluation. A row past its last step repeats it."""
+        count = len(histories)
+        lengths = np.array([h.observations.shape[0] for h in histories])
+        actor = cls.from_bundle(bundle, count)
+        actor.begin(np.ones(count, dtype=bool))
+        answers: list[np.ndarray | None] = [None] * count
+        for t in range(int(lengths.max())):
+            at = np.minimum(t, lengths - 1)
+            step = torch.from_numpy(at.astype(np.int64))
+            observations = np.stack([h.observations[i] for h, i in zip(histories, at, strict=True)])
+            action = actor.act(torch.from_numpy(observations), step)
+            taken = action.clone()  # the history's own action where it has one
+            rewards = np.zeros(count, dtype=np.float32)
+            for row, (h, i) in enumerate(zip(histories, at, strict=True)):
+                if i < h.actions.shape[0]:
+                    taken[row] = torch.as_tensor(h.actions[i])
+                    rewards[row] = h.rewards[i]
+                elif answers[row] is None:
+                    answers[row] = action[row].numpy()
+            actor.record(taken, step, rewards)
+        return np.stack(answers)
 
     def begin(self, rows: np.ndarray) -> None:
         """``rows`` (B,) bool: these sub-environments start a new episode."""

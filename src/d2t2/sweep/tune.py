@@ -56,6 +56,7 @@ def _trial(config: dict[str, Any], context: dict[str, Any]) -> None:
     so the scheduler can stop it early and a trial never retrains for a larger budget."""
     os.environ.update(context["env"])
     os.chdir(context["cwd"])
+    import ray
     import torch
     from ray import tune
 
@@ -64,6 +65,8 @@ def _trial(config: dict[str, Any], context: dict[str, Any]) -> None:
 
     torch.set_num_threads(1)
     trial_id = tune.get_context().get_trial_id() or "local"
+    # Ray's own hostname and node_ip do not tell apart two nodes of one machine.
+    node_id = ray.get_runtime_context().get_node_id()
     point = dict(config["params"])
     seed = int(config["seed"])
     rungs = list(context["rungs"])
@@ -73,7 +76,9 @@ def _trial(config: dict[str, Any], context: dict[str, Any]) -> None:
     shown = {**point, "seed": seed}
 
     def report_rung(step: int, metrics: dict[str, float]) -> None:
-        tune.report({**metrics, "rung": rungs.index(step), "policy_steps": step})
+        tune.report(
+            {**metrics, "rung": rungs.index(step), "policy_steps": step, "node_id": node_id}
+        )
 
     try:
         result = run_pipeline(
@@ -94,6 +99,7 @@ def _trial(config: dict[str, Any], context: dict[str, Any]) -> None:
         report = {k: float(v) for k, v in result.evaluation.metrics.items()}
         report["rung"] = max(len(rungs) - 1, 0)
         report["stages_cached"] = sum(1 for s in result.stages.values() if s.cached)
+        report["node_id"] = node_id
         if rungs:
             report["policy_steps"] = rungs[-1]
         tune.report(report)
@@ -282,7 +288,9 @@ def _start_ray(address: str | None) -> bool:
             raise ConfigError(f"cannot connect to the Ray cluster at {address}: {first}") from None
         return True
     cpus = int(os.environ.get("D2T2_RAY_NUM_CPUS") or os.cpu_count() or 2)
-    ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+    # "local": a new Ray of our own, even where a bare ray.init() would join a cluster that
+    # `ray start` left on this machine (and refuse num_cpus there, with a traceback).
+    ray.init(address="local", num_cpus=cpus, include_dashboard=False, log_to_driver=False)
     return True
 
 
@@ -391,6 +399,7 @@ def _rows(spec: SweepSpec, grid) -> list[dict[str, Any]]:
             "seed": config.get("seed"),
             **{k: (config.get("params") or {}).get(k) for k in spec.keys},
             "error": error,
+            "node": metrics.get("node_id"),  # the node that finished it (a retry's, if retried)
         }
         last_rung = max(len(spec.rungs) - 1, 0)
         complete = status == "TERMINATED" and metrics.get("rung", 0) == last_rung
