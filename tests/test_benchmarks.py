@@ -56,12 +56,16 @@ def write_combo(module, condition, seed, successes):
     path.write_text(json.dumps(row))
 
 
+def report_args(tmp_path, **given) -> argparse.Namespace:
+    """``report frozenlake``'s options, the parser's defaults but for ``given``."""
+    options = {"paired": None, "against": [], "seeds": None, "methods": None, **given}
+    return argparse.Namespace(task="frozenlake", home=str(tmp_path), **options)
+
+
 def test_report_gives_mean_and_standard_error_over_seeds(methods, tmp_path, capsys):
     for seed, (bc, iql) in enumerate([(0.5, 0.7), (0.7, 0.8), (0.6, 0.9)]):
         write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
-    methods.cmd_report(
-        argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None, against=[])
-    )
+    methods.cmd_report(report_args(tmp_path))
     summary = json.loads((tmp_path / "results" / "methods_frozenlake.json").read_text())
     cell = summary["conditions"]["0.6"]
     assert cell["seeds"] == [0, 1, 2]
@@ -80,16 +84,12 @@ def test_report_pairs_a_method_with_every_other_seed_by_seed(methods, tmp_path, 
         [{"BC": 0.5, "IQL": 0.7}, {"BC": 0.7, "IQL": 0.8}, {"BC": 0.6, "IQL": 0.9}, {"BC": 0.1}]
     ):
         write_combo(methods, "0.6", seed, rates)
-    methods.cmd_report(
-        argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="IQL", against=[])
-    )
+    methods.cmd_report(report_args(tmp_path, paired="IQL"))
     out = capsys.readouterr().out
     assert "success_rate, IQL minus each method (paired over seeds)" in out
     assert "| 0.6 | +0.2 ± 0.058 (3 of 3 above) |" in out
     with pytest.raises(SystemExit, match="--paired VDT: not in these results"):
-        methods.cmd_report(
-            argparse.Namespace(task="frozenlake", home=str(tmp_path), paired="VDT", against=[])
-        )
+        methods.cmd_report(report_args(tmp_path, paired="VDT"))
 
 
 def test_report_against_other_results_flags_a_fall_beyond_their_standard_error(
@@ -103,8 +103,7 @@ def test_report_against_other_results_flags_a_fall_beyond_their_standard_error(
     # now: BC 0.05 lower on every seed (within its s.e.), IQL 0.1 lower (beyond it)
     for seed, (bc, iql) in enumerate([(0.45, 0.6), (0.65, 0.7), (0.55, 0.8)]):
         write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
-    args = argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None)
-    methods.cmd_report(argparse.Namespace(**vars(args), against=[str(before)]))
+    methods.cmd_report(report_args(tmp_path, against=[str(before)]))
     out = capsys.readouterr().out
     assert re.search(
         r"\| 0\.6 \| BC \| 0\.55 ± 0\.058 \| 0\.6 ± 0\.058 \| -0\.05 ± \S+ \| no \|", out
@@ -114,11 +113,21 @@ def test_report_against_other_results_flags_a_fall_beyond_their_standard_error(
     )
 
 
+def test_report_keeps_only_the_seeds_and_methods_asked_for(methods, tmp_path, capsys):
+    # seed 3 is an older run's (BC 0.1, VDT 0.9): --seeds 0,1,2 --methods BC,IQL leave it out
+    for seed, (bc, iql) in enumerate([(0.5, 0.7), (0.7, 0.8), (0.6, 0.9)]):
+        write_combo(methods, "0.6", seed, {"BC": bc, "IQL": iql})
+    write_combo(methods, "0.6", 3, {"BC": 0.1, "IQL": 0.1, "VDT": 0.9})
+    methods.cmd_report(report_args(tmp_path, seeds="0,1,2", methods="BC,IQL"))
+    out = capsys.readouterr().out
+    assert "| 0.6 (n=3) | 0.6 ± 0.058 | 0.8 ± 0.058 |" in out and "VDT" not in out
+    summary = json.loads((tmp_path / "results" / "methods_frozenlake.json").read_text())
+    assert set(summary["conditions"]["0.6"]["methods"]) == {"BC", "IQL"}
+
+
 def test_report_without_results_says_what_to_run(methods, tmp_path):
     with pytest.raises(SystemExit, match="run frozenlake"):
-        methods.cmd_report(
-            argparse.Namespace(task="frozenlake", home=str(tmp_path), paired=None, against=[])
-        )
+        methods.cmd_report(report_args(tmp_path))
 
 
 def test_update_replaces_the_rerun_methods_rows_and_keeps_the_others(methods):
