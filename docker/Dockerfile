@@ -20,7 +20,7 @@ FROM ${BASE_IMAGE}
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG RAY_VERSION=2.61.0
-ARG PSYCOPG2_VERSION=2.9.13
+ARG PSYCOPG_VERSION=3.3.10
 ARG PIP_VERSION=26.3
 ARG D2T2_UID=1000
 # A folder of wheels pip looks in besides the index, e.g. a local torch build mounted into the
@@ -54,7 +54,7 @@ COPY pyproject.toml README.md /tmp/d2t2-src/
 COPY src /tmp/d2t2-src/src
 RUN pip install "/tmp/d2t2-src" \
         "ray[default,client,tune]==${RAY_VERSION}" \
-        "psycopg2-binary==${PSYCOPG2_VERSION}" \
+        "psycopg[binary]==${PSYCOPG_VERSION}" \
     && rm -rf /tmp/d2t2-src \
     && d2t2 --version
 

@@ -290,8 +290,8 @@ check "image config: user 1000, entrypoint d2t2, health check" image_config
 check "runs as the non-root user d2t2 (uid 1000)" runs_as_d2t2
 check "torch is the $TORCH_VERSION CPU build" cpu_torch
 check "d2t2 --help" cli_help
-check "the MLflow server's PostgreSQL driver loads (psycopg2)" \
-    in_image python -c 'import psycopg2; print(psycopg2.__version__)'
+check "the MLflow server's PostgreSQL driver loads (psycopg 3, which SQLAlchemy 2.1 reads postgresql:// with)" \
+    in_image python -c 'import psycopg; print(psycopg.__version__)'
 check "mlflow server answers /health" mlflow_health
 check "image health check against the server" in_image python /opt/d2t2/healthcheck.py
 check "d2t2 run frozenlake-d2t2 --smoke (logged and registered on the server)" smoke_run

@@ -70,6 +70,26 @@ TRAINED_STAGES = ("value", "guidance", "latent", "policy")
 
 
 @pytest.fixture(scope="session")
+def postgres_mlflow_server(tmp_path_factory):
+    """A real ``mlflow server`` on a PostgreSQL database (tests/postgres.py), as docs/deploy.md
+    runs it; skips where no PostgreSQL server can start. Tests that use it are marked
+    ``tests.postgres.on_postgres``."""
+    from tests.mlflow_server import start_server
+    from tests.postgres import postgres_missing, start_postgres
+
+    missing = postgres_missing()
+    if missing:
+        pytest.skip(missing)
+    database = start_postgres()
+    try:
+        server = start_server(tmp_path_factory.mktemp("mlflow-pg"), backend_uri=database.uri)
+        yield server
+        server.stop()
+    finally:
+        database.stop()
+
+
+@pytest.fixture(scope="session")
 def mlflow_server(tmp_path_factory, mlflow_template_db):
     """A real ``mlflow server`` on 127.0.0.1 (sqlite backend, served artifacts) for the session;
     tests that use it are marked ``tests.mlflow_server.on_the_server``."""

@@ -61,16 +61,25 @@ class MlflowServer:
                 self.process.wait(timeout=15)
 
 
-def start_server(root: Path, template_db: Path | None = None, timeout: float = 300) -> MlflowServer:
+def start_server(
+    root: Path,
+    template_db: Path | None = None,
+    timeout: float = 300,
+    backend_uri: str | None = None,
+) -> MlflowServer:
+    """``mlflow server`` on a sqlite file under ``root`` (a copy of ``template_db``), or on
+    ``backend_uri`` (e.g. tests/postgres.py's database), with served artifacts."""
     root.mkdir(parents=True, exist_ok=True)
-    database = root / "server.db"
-    if template_db is not None:
-        shutil.copyfile(template_db, database)
+    if backend_uri is None:
+        database = root / "server.db"
+        if template_db is not None:
+            shutil.copyfile(template_db, database)
+        backend_uri = f"sqlite:///{database}"
     port = free_port()
     arguments = [
         "server",
         "--backend-store-uri",
-        f"sqlite:///{database}",
+        backend_uri,
         "--serve-artifacts",
         "--artifacts-destination",
         str(root / "artifacts"),

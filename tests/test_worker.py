@@ -23,6 +23,7 @@ from d2t2.cli import main
 from d2t2.errors import TrackingError
 from d2t2.worker import run_worker
 from tests.mlflow_server import on_the_server
+from tests.postgres import on_postgres
 
 MODEL = "tailgate-d2t2"
 
@@ -347,9 +348,23 @@ def test_concurrent_workers_on_a_server_evaluate_each_pair_exactly_once(
     """Issue 14 item 2: several worker processes started together against one `mlflow server`,
     two rounds over several versions and two evaluation settings: exactly one evaluation run per
     (version, settings), FINISHED, named by the version's tags, and none marked abandoned."""
-    names, versions, workers, rounds = ["stress-a", "stress-b"], 3, 4, 2
     monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server.url)
-    _stress_registry(mlflow_server.url, names, versions)
+    _race(mlflow_server.url, tmp_path, names=["stress-a", "stress-b"], versions=3, workers=4)
+
+
+@on_postgres
+@pytest.mark.slow
+def test_concurrent_workers_on_postgres_evaluate_each_pair_exactly_once(
+    tmp_path, postgres_mlflow_server, monkeypatch
+):
+    """Issue 32 item 6: the same race on the stack docs/deploy.md runs, `mlflow server` on
+    PostgreSQL, over 10 versions (2 models x 5) and two settings."""
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", postgres_mlflow_server.url)
+    _race(postgres_mlflow_server.url, tmp_path, names=["pg-a", "pg-b"], versions=5, workers=4)
+
+
+def _race(url: str, tmp_path, names: list[str], versions: int, workers: int, rounds: int = 2):
+    _stress_registry(url, names, versions)
     gate = tmp_path / "go"
     processes = [
         subprocess.Popen(
@@ -372,7 +387,7 @@ def test_concurrent_workers_on_a_server_evaluate_each_pair_exactly_once(
             p.kill()
     failed = [out[-3000:] for p, out in zip(processes, outputs, strict=True) if p.returncode]
     assert not failed, "\n".join(failed)
-    c = MlflowClient(mlflow_server.url, mlflow_server.url)
+    c = MlflowClient(url, url)
     experiment = c.get_experiment_by_name(tracking.EVALUATION_EXPERIMENT).experiment_id
     runs = [  # every run of these models, whatever its state (deleted ones aside)
         r
