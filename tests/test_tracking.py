@@ -214,6 +214,32 @@ def test_unreachable_server_is_one_line_before_anything_runs(monkeypatch, tmp_pa
     assert main(["models", "list"]) == 2
 
 
+def test_a_read_only_database_is_one_line(mlflow_template_db, tmp_path):
+    """Issue 32: a store the process may read but not write (here sqlite's read-only mode; a
+    read-only file for a non-root user says the same) ends the run in one line naming the
+    cause - not MLflow's logged traceback and SQLAlchemy's autoflush line."""
+    import shutil
+
+    database = tmp_path / "mlflow.db"
+    shutil.copyfile(mlflow_template_db, database)
+    env = {
+        **os.environ,
+        "MLFLOW_TRACKING_URI": f"sqlite:///file:{database}?mode=ro&uri=true",
+        "D2T2_HOME": str(tmp_path / "home"),
+    }
+    done = subprocess.run(
+        [sys.executable, "-m", "d2t2.cli", "run", "gambling-bc", "--smoke", "--no-progress"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert "attempt to write a readonly database" in lines[0] and "writable" in lines[0]
+
+
 def test_a_failed_registration_leaves_no_version_and_a_failed_run(trained_pipeline, monkeypatch):
     from mlflow.exceptions import MlflowException
 

@@ -122,6 +122,9 @@ class Session:
                 f"({unreachable}; gave up after {_retry_summary()}); rerun once it is back "
                 "(finished stages are cached)"
             )
+        database = database_failure(err)
+        if database is not None:
+            return TrackingError(f"{what} failed at {self.uri}: {database}")
         message = str(getattr(err, "message", err)).strip().splitlines()
         return TrackingError(
             f"{what} failed at {self.uri}: {message[0] if message else type(err).__name__}"
@@ -234,6 +237,26 @@ def _retry_summary() -> str:
     return f"{retries} retries of up to {timeout} s; MLFLOW_HTTP_REQUEST_* set them"
 
 
+def database_failure(err: BaseException) -> str | None:
+    """What the store's database itself said, where an MLflow error wraps a database error
+    (SQLAlchemy's first line is about its autoflush, not the cause); None for any other."""
+    from sqlalchemy.exc import DBAPIError
+
+    seen = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, DBAPIError) and err.orig is not None:
+            said = str(err.orig).strip().splitlines()[0]
+            if "readonly database" in said or "read-only" in said:
+                return (
+                    f"{said}: make the database file and its folder writable, or point "
+                    "MLFLOW_TRACKING_URI at a store this process may write"
+                )
+            return said
+        err = err.__cause__ or err.__context__
+    return None
+
+
 #: sqlite stores this process has already opened (and so migrated) under the lock.
 _OPENED_SQLITE: set[str] = set()
 
@@ -241,9 +264,11 @@ _OPENED_SQLITE: set[str] = set()
 def _make_client(uri: str):
     from mlflow.tracking import MlflowClient
 
-    # A new sqlite store announces its schema migration at INFO on every process start.
-    for name in ("mlflow.store.db.utils", "alembic.runtime.migration"):
-        logging.getLogger(name).setLevel(logging.WARNING)
+    # A new sqlite store announces its schema migration at INFO on every process start, and a
+    # database error is logged with its traceback before it is raised - to us, who say it in
+    # one line (TrackingSession.failure).
+    logging.getLogger("alembic.runtime.migration").setLevel(logging.WARNING)
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
     if not uri.startswith("sqlite:///") or uri in _OPENED_SQLITE:
         return MlflowClient(tracking_uri=uri, registry_uri=uri)
 
@@ -277,8 +302,11 @@ def _experiment_id(client, uri: str, name: str) -> str:
         return found.experiment_id
     try:
         return client.create_experiment(name, artifact_location=_artifact_location(uri, name))
-    except MlflowException:  # created by a concurrent process in between
-        return client.get_experiment_by_name(name).experiment_id
+    except MlflowException:
+        found = client.get_experiment_by_name(name)  # created by a concurrent process in between
+        if found is None:  # or not at all (a store this process may not write)
+            raise
+        return found.experiment_id
 
 
 # --- who: the code and the process ---------------------------------------------------------
