@@ -161,7 +161,23 @@ def test_interrupted_stage_resumes_from_last_checkpoint(tmp_path, monkeypatch):
     )
     result = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
     assert starts == [6]  # checkpoints every 2 steps: the crash at step 7 resumes from step 6
-    assert json.loads((result.stages["policy"].directory / "done.json").read_text())["steps"] == 8
+    done = json.loads((result.stages["policy"].directory / "done.json").read_text())
+    assert done["steps"] == 8
+    # the resumed weights are not an uninterrupted run's (the data order does not resume):
+    # the stage says so, cached or not (issue 32, item 4)
+    assert done["resumed_at_step"] == 6 and result.stages["policy"].resumed_at_step == 6
+    again = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
+    assert again.stages["policy"].cached and again.stages["policy"].resumed_at_step == 6
+    from mlflow.tracking import MlflowClient
+
+    from d2t2 import tracking
+
+    client = MlflowClient(tracking.tracking_uri())
+    experiment = client.get_experiment_by_name(tracking.TRAINING_EXPERIMENT).experiment_id
+    tagged = client.search_runs(
+        [experiment], "tags.`d2t2.stage.policy.resumed_at_step` = '6'", max_results=10
+    )
+    assert len(tagged) == 2  # both pipeline runs that used the resumed stage say so
 
 
 def test_value_stage_budget_counts_whole_updates(tmp_path):

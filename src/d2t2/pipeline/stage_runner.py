@@ -52,6 +52,10 @@ class StageResult:
     module: Any
     cached: bool
     metrics: dict[str, float] = field(default_factory=dict)
+    #: the training went on from an interrupted one's checkpoint at this step (None: it ran
+    #: from the start). Its weights are then not those an uninterrupted run under the same key
+    #: gets: the data order does not resume (issue 32, item 4).
+    resumed_at_step: int | None = None
 
 
 def stage_params(
@@ -206,7 +210,15 @@ def _load(plan: StagePlan) -> StageResult | None:
         )
         return None
     module.eval()
-    return StageResult(name, directory.name, directory, module, True, info.get("metrics", {}))
+    return StageResult(
+        name,
+        directory.name,
+        directory,
+        module,
+        True,
+        info.get("metrics", {}),
+        info.get("resumed_at_step"),
+    )
 
 
 def _cached_labels(path: Path, compute) -> dict[str, np.ndarray]:
@@ -254,7 +266,16 @@ def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> Sta
     module = plan.stage_cls(**plan.params)
     trainer = build_trainer(plan, progress, dm.batches_per_epoch, callbacks)
     last = directory / "checkpoints" / "last.ckpt"
-    trainer.fit(module, datamodule=dm, ckpt_path=str(last) if _resumable(last) else None)
+    resumed_at_step = _checkpoint_step(last) if _resumable(last) else None
+    if resumed_at_step is not None:
+        log.warning(
+            "d2t2: stage %s resumes an interrupted training at step %d; its weights will not be "
+            "those of an uninterrupted run (recorded in %s and the run's tags)",
+            plan.name,
+            resumed_at_step,
+            directory / "done.json",
+        )
+    trainer.fit(module, datamodule=dm, ckpt_path=str(last) if resumed_at_step is not None else None)
     module.eval()
     metrics = {
         k: float(v)
@@ -265,8 +286,18 @@ def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> Sta
     with atomic_path(directory / "model.safetensors") as tmp:
         save_file(state, tmp)
     (directory / "labels.npz").unlink(missing_ok=True)  # labels of an older training
-    atomic_write_json(directory / "done.json", {"metrics": metrics, "steps": trainer.global_step})
-    return StageResult(plan.name, plan.key, directory, module, False, metrics)
+    done = {"metrics": metrics, "steps": trainer.global_step, "resumed_at_step": resumed_at_step}
+    atomic_write_json(directory / "done.json", done)
+    return StageResult(plan.name, plan.key, directory, module, False, metrics, resumed_at_step)
+
+
+def _checkpoint_step(checkpoint: Path) -> int:
+    """The training step a Lightning checkpoint was saved at."""
+    import torch
+
+    # weights_only: the step is a plain int, and nothing else of the file needs unpickling
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    return int(state.get("global_step", 0))
 
 
 def write_fit_config(plan: StagePlan, dm) -> Path:

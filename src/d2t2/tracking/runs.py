@@ -229,6 +229,8 @@ def log_pipeline(result: Any, *, register: bool = True) -> PipelineTracking:
         }
         for name, stage in result.stages.items():
             tags[f"d2t2.stage.{name}.cached"] = str(stage.cached).lower()
+            if stage.resumed_at_step is not None:
+                tags[f"d2t2.stage.{name}.resumed_at_step"] = str(stage.resumed_at_step)
             if name in stage_runs:
                 tags[f"d2t2.stage.{name}.run_id"] = stage_runs[name].info.run_id
         run_id = start_run(client, experiment_id, result.experiment, tags, start).info.run_id
