@@ -230,6 +230,9 @@ def test_a_read_only_database_is_one_line(mlflow_template_db, tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "d2t2.cli", "run", "gambling-bc", "--smoke", "--no-progress"],
         env=env,
+        # MLflow makes the folder of a sqlite path that is not a plain one (here "file:/...")
+        # relative to the working directory: keep it in the test's folder
+        cwd=tmp_path,
         capture_output=True,
         text=True,
         timeout=300,

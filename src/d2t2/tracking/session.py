@@ -274,7 +274,7 @@ def _make_client(uri: str):
 
     # Two processes opening a new sqlite store at once both run its schema migration and one
     # fails ("Online migration expected to match one row"): open it one at a time, once.
-    with file_lock(Path(uri.removeprefix("sqlite:///"))):
+    with file_lock(sqlite_file(uri)):
         client = MlflowClient(tracking_uri=uri, registry_uri=uri)
         client.search_experiments(max_results=1)
         client.search_registered_models(max_results=1)
@@ -285,11 +285,19 @@ def _make_client(uri: str):
 def _artifact_location(uri: str, experiment: str) -> str | None:
     """A sqlite store keeps artifacts in ``mlartifacts/<experiment>`` beside the database (as
     ``mlflow server`` does by default); a server decides for itself (``None``)."""
+    database = sqlite_file(uri)
+    if database is None:
+        return None
+    return (database.parent / "mlartifacts" / experiment).resolve().as_uri()
+
+
+def sqlite_file(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI, also in sqlite's URI-filename form
+    (``sqlite:///file:/path/db?mode=ro&uri=true``); None for another store."""
     prefix = "sqlite:///"
     if not uri.startswith(prefix):
         return None
-    database = Path(uri[len(prefix) :].split("?")[0])
-    return (database.parent / "mlartifacts" / experiment).resolve().as_uri()
+    return Path(uri[len(prefix) :].split("?")[0].removeprefix("file:"))
 
 
 def _experiment_id(client, uri: str, name: str) -> str:
