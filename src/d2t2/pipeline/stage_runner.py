@@ -292,12 +292,18 @@ def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> Sta
 
 
 def _checkpoint_step(checkpoint: Path) -> int:
-    """The training step a Lightning checkpoint was saved at."""
+    """The training step a Lightning checkpoint was saved at (-1 where the file holds more
+    than plain tensors and numbers: Lightning reads it in full when it resumes)."""
+    import pickle
+
     import torch
 
     # weights_only: the step is a plain int, and nothing else of the file needs unpickling
-    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    return int(state.get("global_step", 0))
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, AttributeError):
+        return -1
+    return int(state.get("global_step", -1))
 
 
 def write_fit_config(plan: StagePlan, dm) -> Path:
