@@ -468,6 +468,10 @@ def cmd_report(args) -> None:
                     ]
                 if vals:
                     cell["methods"][m][metric] = mean_se(vals)
+            per_step = [eval_ms_per_step(r["methods"][m]) for r in at if m in r["methods"]]
+            per_step = [v for v in per_step if v is not None]
+            if per_step:
+                cell["methods"][m]["eval_ms_per_step"] = mean_se(per_step)
         greedy = [backfill_recipe(r, Path(args.home)).get("greedy_success") for r in at]
         if all(g is not None for g in greedy):
             cell["data"]["greedy_success"] = mean_se(greedy)
@@ -516,6 +520,18 @@ def cmd_report(args) -> None:
                 greedy = cell["data"].get("greedy_pct_optimal")
                 line.append(fmt(greedy) if greedy else "-")
             print("| " + " | ".join(line) + " |")
+    print(f"\n### {args.task}: evaluation ms per env step (mean ± s.e. over seeds)\n")
+    print("| " + " | ".join([spec["title"], *methods]) + " |")
+    print("|" + "---|" * (len(methods) + 1))
+    for c in conditions:
+        cell = summary["conditions"][c]
+        line = [c] + [
+            fmt(cell["methods"][m]["eval_ms_per_step"])
+            if "eval_ms_per_step" in cell["methods"][m]
+            else "-"
+            for m in methods
+        ]
+        print("| " + " | ".join(line) + " |")
     if args.paired:
         print_paired(args.task, args.paired, rows, conditions, methods)
     for against in args.against:
@@ -525,6 +541,14 @@ def cmd_report(args) -> None:
     out.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}")
     plot(args.task, summary, conditions, methods)
+
+
+def eval_ms_per_step(row: dict) -> float | None:
+    """A method's evaluation wall time per env step (ms): ``eval_s`` over episodes x mean
+    length; None where the row lacks them (a grid of targets, older files)."""
+    metrics = row.get("metrics", {})
+    steps = metrics.get("episodes", 0) * metrics.get("length_mean", 0)
+    return 1e3 * row["eval_s"] / steps if "eval_s" in row and steps else None
 
 
 def print_paired(task: str, ours: str, rows: list, conditions: list[str], methods: list[str]):

@@ -125,6 +125,12 @@ def test_report_keeps_only_the_seeds_and_methods_asked_for(methods, tmp_path, ca
     assert set(summary["conditions"]["0.6"]["methods"]) == {"BC", "IQL"}
 
 
+def test_evaluation_time_per_env_step_is_eval_seconds_over_episode_steps(methods):
+    row = {"eval_s": 2.0, "metrics": {"episodes": 10.0, "length_mean": 40.0}}
+    assert methods.eval_ms_per_step(row) == pytest.approx(5.0)  # 2 s over 400 steps
+    assert methods.eval_ms_per_step({"eval_s": 2.0, "metrics": {}}) is None
+
+
 def test_report_without_results_says_what_to_run(methods, tmp_path):
     with pytest.raises(SystemExit, match="run frozenlake"):
         methods.cmd_report(report_args(tmp_path))
