@@ -62,16 +62,14 @@ def mc_returns(store, gamma: float, final_value: np.ndarray) -> np.ndarray:
 
 
 def auc(low: np.ndarray, high: np.ndarray) -> float:
-    """P(a value of ``low`` < one of ``high``), ties counted half (Mann-Whitney)."""
-    both = np.concatenate([low, high])
-    order = both.argsort(kind="stable")
-    ranks = np.empty(len(both))
-    ranks[order] = np.arange(1, len(both) + 1)
-    for value in np.unique(both[np.diff(np.sort(both), prepend=np.nan) == 0]):
-        tied = both == value
-        ranks[tied] = ranks[tied].mean()
-    greater = ranks[len(low) :].sum() - len(high) * (len(high) + 1) / 2
-    return float(greater / (len(low) * len(high)))
+    """P(a value of ``low`` < one of ``high``), ties counted half: the ROC AUC of telling
+    ``high`` (label 1) from ``low`` by the value."""
+    import torch
+    from torchmetrics.functional.classification import binary_auroc
+
+    scores = torch.from_numpy(np.concatenate([low, high]))
+    labels = torch.cat([torch.zeros(len(low)), torch.ones(len(high))]).long()
+    return float(binary_auroc(scores, labels))
 
 
 def check(d_mark: str, seed: int, user: dict) -> dict:
