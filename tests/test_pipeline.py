@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,6 +182,44 @@ def test_interrupted_stage_resumes_from_last_checkpoint(tmp_path, monkeypatch):
     assert len(tagged) == 2  # both pipeline runs that used the resumed stage say so
 
 
+def _weights(result) -> dict[str, str]:
+    return {
+        name: hashlib.sha256((r.directory / "model.safetensors").read_bytes()).hexdigest()
+        for name, r in result.stages.items()
+    }
+
+
+def test_a_stage_key_pins_its_weights_whatever_was_cached(tmp_path):
+    """Issue 32, item 4: retrained after its folder is deleted, or trained after another
+    method left the stages before it in the cache, a stage hashes equal to the first run."""
+    import shutil
+
+    experiment = "gambling-d2t2"  # value, guidance, latent, policy
+    fresh = run_pipeline(experiment, smoke=True, home=tmp_path / "a", progress=False)
+    weights = _weights(fresh)
+    assert len(set(weights.values())) == 4
+
+    for name in ("guidance", "latent", "policy"):
+        shutil.rmtree(fresh.stages[name].directory)
+    retrained = run_pipeline(experiment, smoke=True, home=tmp_path / "a", progress=False)
+    assert [n for n, r in retrained.stages.items() if not r.cached] == [
+        "guidance",
+        "latent",
+        "policy",
+    ]
+    assert _weights(retrained) == weights
+
+    # another home where IQL trained the value stage first: the rest trains after a cached one
+    other = tmp_path / "b"
+    run_pipeline("gambling-iql", smoke=True, home=other, progress=False)
+    after_iql = run_pipeline(experiment, smoke=True, home=other, progress=False)
+    assert after_iql.stages["value"].cached
+    assert {n: r.key for n, r in after_iql.stages.items()} == {
+        n: r.key for n, r in fresh.stages.items()
+    }
+    assert _weights(after_iql) == weights
+
+
 def test_value_stage_budget_counts_whole_updates(tmp_path):
     result = run_pipeline(
         "gambling-iql",
@@ -211,8 +251,18 @@ def test_run_cli_and_fit_cli_retrain_a_stage(tmp_path, monkeypatch, capsys):
     assert main(["run", "gambling-vdt", "--smoke", "--no-progress", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary["stages"]) == {"value", "policy"}
-    fit_yaml = f"{summary['stages']['policy']['directory']}/fit.yaml"
-    assert main(["fit", "--config", fit_yaml, "--trainer.max_steps", "2"]) == 0
+    policy = Path(summary["stages"]["policy"]["directory"])
+    assert main(["fit", "--config", str(policy / "fit.yaml")]) == 0
+    # the stage's own seed and Trainer settings: the same weights, on the same thread count
+    # (`d2t2 run` trains on `torch_threads`, 1, which the run left this process at)
+    import torch
+    from safetensors.torch import load_file
+
+    (checkpoint,) = (policy / "fit").glob("*/*/checkpoints/*.ckpt")
+    refit = torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
+    trained = load_file(policy / "model.safetensors")
+    assert refit.keys() == trained.keys()
+    assert all(torch.equal(refit[k], trained[k]) for k in trained)
     import mlflow
 
     client = mlflow.MlflowClient()

@@ -9,7 +9,7 @@ exports and evaluates a bundle (``bundles/<experiment>/export.lock`` under ``D2T
 waits for the three policies, then kills one worker with Ray's ``Cluster.remove_node`` while
 its trial waits on that lock. The sweep finishes on the other two nodes, every trial
 reported, no stage trained twice (the retry loads what the killed attempt trained from the
-shared home).
+shared home), every trial scoring what it scored on one node.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ SMOKE = REPO / "sweeps" / "smoke.yaml"
 EXPERIMENT = "tailgate-d2t2"
 STAGES = ("value", "guidance", "latent", "policy")
 #: what a trial reports about itself rather than about its policy
-NOT_SCORES = {"m.stages_cached", "m.rung"}
+NOT_SCORES = {"m.stages_cached", "m.rung", "m.time_total_s"}
 
 pytestmark = pytest.mark.slow
 
@@ -200,9 +200,9 @@ def test_smoke_sweep_on_three_nodes_survives_a_killed_worker(
     assert len(keys) == len(set(keys)) == 10
     assert {run.info.status for run in runs} == {"FINISHED"}
 
-    # The same trials on one node and on the cluster: every trial reported both times. Equal
-    # scores are not asserted: a stage trained after a cached one starts from another random
-    # state than one trained after its upstream in the same run, and which trial of a seed
-    # trains the shared stages depends on scheduling (issue 32, item 4).
+    # The same trials on one node and on the cluster score the same: every stage starts from
+    # the run's seed, so which trial of a seed trained the shared stages, and on which node,
+    # does not change any weight (issue 32, item 4)
     assert alone.keys() == rows.keys()
     assert all(_scores(row) for row in alone.values())
+    assert {k: _scores(r) for k, r in rows.items()} == {k: _scores(r) for k, r in alone.items()}

@@ -103,6 +103,8 @@ class StagePlan:
     trainer: TrainerConfig
     batch_size: int
     directory: Path
+    #: the run's seed (part of the key): every stage's training starts from it
+    seed: int = 0
     #: the run settings its derived labels follow, as the stage class names them
     #: (``label_settings``: the value stage's eq. 4 ``steering_gamma``); not in the key
     label_settings: dict[str, Any] = field(default_factory=dict)
@@ -144,6 +146,7 @@ def plan_stage(name: str, run: RunContext, upstream: dict[str, Any]) -> StagePla
         cfg.stages[name].trainer,
         batch_size,
         inside(run.home, "stages", name, key),
+        int(cfg.seed),
         {setting: getattr(cfg, setting) for setting in stage_cls.label_settings},
     )
 
@@ -257,12 +260,18 @@ def _resumable(checkpoint: Path) -> bool:
 
 
 def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> StageResult:
+    import lightning as L
     from safetensors.torch import save_file
 
     directory = plan.directory
     directory.mkdir(parents=True, exist_ok=True)
     atomic_write_json(directory / "params.json", plan.params)
     write_fit_config(plan, dm)
+    # From the run's seed, not from wherever the stages before left the global generators (a
+    # stage trained in this process or loaded from the cache leaves them in different states):
+    # the weights are a function of the key, in any run and in any order of the trials that
+    # share the stage. The first stage of a run starts where it always did.
+    L.seed_everything(plan.seed, workers=True, verbose=False)
     module = plan.stage_cls(**plan.params)
     trainer = build_trainer(plan, progress, dm.batches_per_epoch, callbacks)
     last = directory / "checkpoints" / "last.ckpt"
@@ -335,11 +344,35 @@ def write_fit_config(plan: StagePlan, dm) -> Path:
         },
         "data": data,
         "trainer": {
-            "max_steps": int(plan.trainer_steps),
+            **trainer_settings(plan, dm.batches_per_epoch),
             "default_root_dir": str(directory / "fit"),
         },
+        # the seed the stage's training starts from in `d2t2 run` (:func:`_train`)
+        "seed_everything": plan.seed,
     }
     return atomic_write_text(directory / "fit.yaml", yaml.safe_dump(config, sort_keys=False))
+
+
+def trainer_settings(plan: StagePlan, batches_per_epoch: int) -> dict[str, Any]:
+    """The Trainer arguments that decide what the stage learns: the ones `d2t2 run` trains it
+    with and its ``fit.yaml`` retrains it with."""
+    trainer_cfg = plan.trainer
+    val_every = trainer_cfg.val_check_interval
+    return {
+        "max_steps": int(plan.trainer_steps),
+        # One batch is one update for every stage, so this many epochs hold the budget (and
+        # the progress bar can show "epoch i/n").
+        "max_epochs": -(-int(trainer_cfg.max_steps) // batches_per_epoch),
+        "val_check_interval": val_every,
+        "check_val_every_n_epoch": None if val_every else 1,
+        "accelerator": trainer_cfg.accelerator,
+        "devices": trainer_cfg.devices,
+        "precision": trainer_cfg.precision,
+        "gradient_clip_val": (
+            trainer_cfg.gradient_clip_val if plan.stage_cls.trainer_clips_gradients else None
+        ),
+        "log_every_n_steps": trainer_cfg.log_every_n_steps,
+    }
 
 
 def build_trainer(
@@ -362,21 +395,8 @@ def build_trainer(
     all_callbacks = [checkpoints, *callbacks]
     if progress:
         all_callbacks.append(progress_callback(name))
-    val_every = trainer_cfg.val_check_interval
     return L.Trainer(
-        max_steps=trainer_steps,
-        # One batch is one update for every stage, so this many epochs hold the budget (and
-        # the progress bar can show "epoch i/n").
-        max_epochs=-(-int(trainer_cfg.max_steps) // batches_per_epoch),
-        val_check_interval=val_every,
-        check_val_every_n_epoch=None if val_every else 1,
-        accelerator=trainer_cfg.accelerator,
-        devices=trainer_cfg.devices,
-        precision=trainer_cfg.precision,
-        gradient_clip_val=(
-            trainer_cfg.gradient_clip_val if plan.stage_cls.trainer_clips_gradients else None
-        ),
-        log_every_n_steps=trainer_cfg.log_every_n_steps,
+        **trainer_settings(plan, batches_per_epoch),
         logger=stage_logger(name, to_dict(trainer_cfg), directory),
         callbacks=all_callbacks,
         enable_progress_bar=progress,
