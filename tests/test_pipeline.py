@@ -136,48 +136,72 @@ def test_guidance_stage_cache_follows_the_steering_targets(tmp_path):
     assert a.stages["guidance"].key != b.stages["guidance"].key
 
 
-def test_interrupted_stage_resumes_from_last_checkpoint(tmp_path, monkeypatch):
-    from d2t2.stages import PolicyStage
+@pytest.mark.parametrize(
+    ("experiment", "stage", "crash_at"),
+    [
+        ("gambling-bc", "policy", 7),  # mid-epoch (4 batches an epoch): resumes at step 6
+        ("gambling-bc", "policy", 5),  # resumes at step 4, an epoch's end
+        ("gambling-d2t2", "latent", 7),  # the VAE draws from the global generator
+        ("frozenlake-iql", "value", 7),  # the time-aware critic draws the steps it reads
+    ],
+)
+def test_an_interrupted_stage_resumes_to_an_uninterrupted_runs_weights(
+    experiment, stage, crash_at, tmp_path, monkeypatch
+):
+    from d2t2.stages import STAGES
 
-    original = PolicyStage.training_step
+    overrides = [f"stages.{stage}.trainer.max_steps=8", f"stages.{stage}.params.dropout=0.1"]
+    if stage != "policy":
+        overrides.pop()
+    uninterrupted = run_pipeline(
+        experiment, overrides, smoke=True, home=tmp_path / "whole", progress=False
+    )
+
+    stage_cls = type(uninterrupted.stages[stage].module)
+    assert stage_cls in STAGES.values()
+    original = stage_cls.training_step
     calls = {"n": 0}
 
     def failing(self, batch, batch_idx):
         calls["n"] += 1
-        if calls["n"] == 7:
+        if calls["n"] == crash_at:
             raise RuntimeError("simulated crash")
         return original(self, batch, batch_idx)
 
-    monkeypatch.setattr(PolicyStage, "training_step", failing)
-    overrides = ["stages.policy.trainer.max_steps=8"]
+    home = tmp_path / "interrupted"
+    monkeypatch.setattr(stage_cls, "training_step", failing)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
-    stage_dirs = [p for p in (tmp_path / "stages" / "policy").iterdir() if p.is_dir()]
+        run_pipeline(experiment, overrides, smoke=True, home=home, progress=False)
+    stage_dirs = [p for p in (home / "stages" / stage).iterdir() if p.is_dir()]
     assert len(stage_dirs) == 1 and (stage_dirs[0] / "checkpoints" / "last.ckpt").is_file()
     assert not (stage_dirs[0] / "done.json").exists()
 
-    monkeypatch.setattr(PolicyStage, "training_step", original)
+    monkeypatch.setattr(stage_cls, "training_step", original)
     starts = []
     monkeypatch.setattr(
-        PolicyStage, "on_train_start", lambda self: starts.append(self.trainer.global_step)
+        stage_cls, "on_train_start", lambda self: starts.append(self.trainer.global_step)
     )
-    result = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
-    assert starts == [6]  # checkpoints every 2 steps: the crash at step 7 resumes from step 6
-    done = json.loads((result.stages["policy"].directory / "done.json").read_text())
-    assert done["steps"] == 8
-    # the resumed weights are not an uninterrupted run's (the data order does not resume):
-    # the stage says so, cached or not (issue 32, item 4)
-    assert done["resumed_at_step"] == 6 and result.stages["policy"].resumed_at_step == 6
-    again = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
-    assert again.stages["policy"].cached and again.stages["policy"].resumed_at_step == 6
+    result = run_pipeline(experiment, overrides, smoke=True, home=home, progress=False)
+    resumed_at = crash_at - 1  # checkpoints every 2 steps, the crash in step crash_at
+    assert starts == [resumed_at]
+    done = json.loads((result.stages[stage].directory / "done.json").read_text())
+    assert done["steps"] == 8 and done["resumed_at_step"] == resumed_at
+    assert done["resumed_exactly"] is True
+    assert result.stages[stage].key == uninterrupted.stages[stage].key
+    assert _weights(result) == _weights(uninterrupted)
+
+    again = run_pipeline(experiment, overrides, smoke=True, home=home, progress=False)
+    assert again.stages[stage].cached and again.stages[stage].resumed_at_step == resumed_at
     from mlflow.tracking import MlflowClient
 
     from d2t2 import tracking
 
     client = MlflowClient(tracking.tracking_uri())
-    experiment = client.get_experiment_by_name(tracking.TRAINING_EXPERIMENT).experiment_id
+    experiment_id = client.get_experiment_by_name(tracking.TRAINING_EXPERIMENT).experiment_id
     tagged = client.search_runs(
-        [experiment], "tags.`d2t2.stage.policy.resumed_at_step` = '6'", max_results=10
+        [experiment_id],
+        f"tags.`d2t2.stage.{stage}.resumed_at_step` = '{resumed_at}'",
+        max_results=10,
     )
     assert len(tagged) == 2  # both pipeline runs that used the resumed stage say so
 

@@ -135,6 +135,7 @@ class StepSampler:
         self.num_batches = num_batches
         self.seed = seed
         self.epoch = 0
+        self._resume: int | None = None
         self._cumulative: np.ndarray | None = None
         if sampling == "episodes":
             episode = trajectories.episode_index[self.candidates]
@@ -145,10 +146,24 @@ class StepSampler:
     def __len__(self) -> int:
         return self.num_batches
 
+    def set_epoch(self, epoch: int) -> None:
+        """Lightning calls this as every epoch starts, a resumed one too."""
+        self.epoch = epoch
+
+    def resume_at(self, batch: int) -> None:
+        """Start the next iteration at overall batch ``batch`` (epoch ``batch //
+        num_batches``, that many batches in): where an interrupted training stopped, so the
+        batches after it are an uninterrupted run's."""
+        self._resume = batch
+
     def __iter__(self) -> Iterator[np.ndarray]:
+        skip = 0
+        if self._resume is not None:
+            self.epoch, skip = divmod(self._resume, self.num_batches)
+            self._resume = None
         rng = np.random.default_rng((self.seed, self.epoch))
         self.epoch += 1
-        for _ in range(self.num_batches):
+        for index in range(self.num_batches):
             if self._cumulative is None:
                 picks = rng.integers(0, self.candidates.shape[0], size=self.batch_size)
             else:
@@ -156,7 +171,8 @@ class StepSampler:
                 picks = np.minimum(
                     np.searchsorted(self._cumulative, u, side="right"), self.candidates.shape[0] - 1
                 )
-            yield self.candidates[picks]
+            if index >= skip:  # the skipped batches are drawn all the same: the stream is one
+                yield self.candidates[picks]
 
 
 class SequentialSteps:

@@ -85,7 +85,8 @@ def smoke_overrides(experiment: str | Any) -> dict[str, Any]:
 
 def quiet_lightning() -> None:
     """Hide Lightning's per-fit banners and the warnings that do not apply to these stages
-    (tiny smoke epochs, IQL's manual optimisation checkpointed between updates)."""
+    (tiny smoke epochs, IQL's manual optimisation checkpointed between updates, a mid-epoch
+    resume, which :class:`~d2t2.pipeline.resume.ExactResume` makes exact)."""
     import logging
     import warnings
 
@@ -94,6 +95,7 @@ def quiet_lightning() -> None:
         r"`isinstance\(treespec, LeafSpec\)` is deprecated",
         r"The number of training batches",
         r"Using ModelCheckpoint with manual optimization",
+        r"You're resuming from a checkpoint that ended before the epoch ended",
     ):
         warnings.filterwarnings("ignore", message=message)
 

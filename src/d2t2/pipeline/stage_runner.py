@@ -263,6 +263,8 @@ def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> Sta
     import lightning as L
     from safetensors.torch import save_file
 
+    from d2t2.pipeline.resume import ExactResume
+
     directory = plan.directory
     directory.mkdir(parents=True, exist_ok=True)
     atomic_write_json(directory / "params.json", plan.params)
@@ -278,8 +280,8 @@ def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> Sta
     resumed_at_step = _checkpoint_step(last) if _resumable(last) else None
     if resumed_at_step is not None:
         log.warning(
-            "d2t2: stage %s resumes an interrupted training at step %d; its weights will not be "
-            "those of an uninterrupted run (recorded in %s and the run's tags)",
+            "d2t2: stage %s resumes an interrupted training at step %d (recorded in %s and the "
+            "run's tags)",
             plan.name,
             resumed_at_step,
             directory / "done.json",
@@ -295,7 +297,14 @@ def _train(plan: StagePlan, dm, progress: bool, callbacks: Sequence[Any]) -> Sta
     with atomic_path(directory / "model.safetensors") as tmp:
         save_file(state, tmp)
     (directory / "labels.npz").unlink(missing_ok=True)  # labels of an older training
-    done = {"metrics": metrics, "steps": trainer.global_step, "resumed_at_step": resumed_at_step}
+    (resume,) = (c for c in trainer.callbacks if isinstance(c, ExactResume))
+    done = {
+        "metrics": metrics,
+        "steps": trainer.global_step,
+        "resumed_at_step": resumed_at_step,
+        # whether the resumed batches and random draws were an uninterrupted run's
+        "resumed_exactly": resume.exact,
+    }
     atomic_write_json(directory / "done.json", done)
     return StageResult(plan.name, plan.key, directory, module, False, metrics, resumed_at_step)
 
@@ -382,6 +391,7 @@ def build_trainer(
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     from d2t2.pipeline.progress import progress_callback
+    from d2t2.pipeline.resume import ExactResume
     from d2t2.tracking import stage_logger
 
     name, trainer_cfg, trainer_steps = plan.name, plan.trainer, plan.trainer_steps
@@ -392,7 +402,7 @@ def build_trainer(
         every_n_train_steps=max(1, trainer_steps // 4),
         save_top_k=0,
     )
-    all_callbacks = [checkpoints, *callbacks]
+    all_callbacks = [checkpoints, ExactResume(directory / "checkpoints"), *callbacks]
     if progress:
         all_callbacks.append(progress_callback(name))
     return L.Trainer(
