@@ -27,7 +27,7 @@ from tests.mlflow_server import start_model_server
 pytestmark = pytest.mark.xdist_group("rest-serving")
 
 FROZENLAKE = "frozenlake-d2t2-steer-n"  # the quick start's default: ours, discrete actions
-EPISODES = 3
+EPISODES = 20  # issue 33: every step of 20 whole episodes per task
 
 
 def use_store(tracking_uri: str) -> None:
