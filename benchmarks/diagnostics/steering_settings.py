@@ -18,10 +18,9 @@ mean over seeds. The settings are applied at evaluation only,
 so the policy and g_zeta are the same for every setting; the method's config values are what the
 stages were trained with. Extra ``key=value`` are pipeline overrides.
 
-A seed trained here in one pipeline on a fresh home is another draw of g_zeta and the policy
-than the same seed in ``benchmarks/methods.py``, where a baseline trained the value stage first
-(the pipeline seeds once per run, so the stages after a cached one start from another random
-state). ``--quick``: ``--smoke`` budgets in a temporary folder (tests/test_benchmarks.py).
+A seed trained here gets the same stages as the same seed in ``benchmarks/methods.py`` (a
+stage's weights are a function of its cache key, docs/tracking.md). ``--quick``: ``--smoke``
+budgets in a temporary folder (tests/test_benchmarks.py).
 """
 
 import sys
