@@ -72,6 +72,10 @@ def experiment_of(task_experiment: str, method: str) -> tuple[str, dict]:
 #: DT(t)'s grid, as fractions of the dataset's top return (the best is reported).
 RTG_FRACTIONS = (0.25, 0.5, 0.75, 1.0, 1.25)
 
+#: FrozenLake's recipe tables decide differences of 0.01-0.05 in success rate, where 100
+#: episodes' standard error is ~0.04 per seed; 300 bring it to ~0.025 (issue 30's targets)
+EPISODES_RECIPES = 300
+
 TASKS = {
     "frozenlake": {
         "experiment": "frozenlake",
@@ -91,7 +95,7 @@ TASKS = {
         "title": "p (intended-move probability), Q-learning 20 sweeps",
         "conditions": ["0.6", "0.8"],
         "extra": lambda c: {"data.recipe_params.q_sweeps": 20},
-        "episodes": 100,
+        "episodes": EPISODES_RECIPES,
         "num_envs": 10,
         "metrics": ("return_mean", "success_rate", "pct_optimal"),
     },
@@ -107,7 +111,7 @@ TASKS = {
             "data.recipe_params.epsilon": 0.1,
             "data.episodes": 2000,
         },
-        "episodes": 100,
+        "episodes": EPISODES_RECIPES,
         "num_envs": 10,
         "metrics": ("return_mean", "success_rate", "pct_optimal"),
     },
@@ -124,7 +128,7 @@ TASKS = {
             "data.recipe_params.epsilon": 0.1,
             "data.episodes": 2000,
         },
-        "episodes": 100,
+        "episodes": EPISODES_RECIPES,
         "num_envs": 10,
         "metrics": ("return_mean", "success_rate", "pct_optimal"),
     },
