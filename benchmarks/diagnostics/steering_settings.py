@@ -39,9 +39,11 @@ def actor_settings(item: str) -> dict:
     the bundle's), or positional ``q_margin:action_min_prob[:min_prob]`` with ``twin_margin``
     0, the actor the measurements before issue 30 screened (``min_prob`` the bundle's unless
     given)."""
-    if "=" in item:  # integers stay integers (``proposals``)
+    if "=" in item:  # YAML's scalars: integers stay integers (``proposals``), names strings
+        import yaml
+
         pairs = (pair.split("=", 1) for pair in item.split(":"))
-        return {k: int(v) if v.lstrip("-").isdigit() else float(v) for k, v in pairs}
+        return {k: yaml.safe_load(v) for k, v in pairs}
     values = [float(x) for x in item.split(":")]
     out = {"q_margin": values[0], "action_min_prob": values[1], "twin_margin": 0.0}
     return out if len(values) < 3 else {**out, "min_prob": values[2]}

@@ -83,7 +83,6 @@ class SteeringActor(Actor):
         self.select = settings.select
         self.q_margin = float(settings.q_margin)
         self.twin_margin = float(settings.twin_margin)
-        self.band_anchor = str(getattr(settings, "band_anchor", "every_code"))
         # the proposals' offsets from the head's mean in standard deviations: fixed, so acting
         # is deterministic (in-process, in serving, across runs) without a random state
         stochastic = not self.discrete and getattr(policy, "stochastic", False)
@@ -144,15 +143,11 @@ class SteeringActor(Actor):
         window[self.history.column] = column
         states = (observations[rows], timesteps[rows], previous[rows])
         # the policy's own pick (the most probable code, its greedy action) is ahead by q_margin
-        pick = codes == best_prob[rows]
-        bonus = self.q_margin * pick.float()
-        # whose greedy action the band judges at its upper bound: each code's, or the policy's
-        # pick only (every other code's action then an alternative, judged at its lower bound)
-        anchored = pick if self.band_anchor == "policy_pick" else torch.ones_like(pick)
+        bonus = self.q_margin * (codes == best_prob[rows]).float()
         if self.discrete:
-            actions, q = self._plausible_actions(window, *states, bonus, anchored)
+            actions, q = self._plausible_actions(window, *states, bonus)
         else:
-            actions, q = self._proposed_actions(window, *states, bonus, anchored)
+            actions, q = self._proposed_actions(window, *states, bonus)
         # ties (several codes that make the same action) go to the more probable code
         table = torch.full((B, C), float("-inf"))
         table[rows, codes] = q + 1e-6 * probs[rows, codes]
@@ -161,7 +156,7 @@ class SteeringActor(Actor):
         acts[rows, codes] = actions
         return choice, acts[torch.arange(B), choice]
 
-    def _plausible_actions(self, window, observations, timesteps, previous, bonus, anchored):
+    def _plausible_actions(self, window, observations, timesteps, previous, bonus):
         """Per candidate, the best-Q action among those the guided policy gives probability
         >= ``action_min_prob`` (its greedy action always, ahead by ``bonus``). Returns actions
         (M,), their scores (M,)."""
@@ -175,12 +170,11 @@ class SteeringActor(Actor):
         q_min, spread = torch.minimum(q1, q2), self.twin_margin * (q1 - q2).abs()
         q = q_min - spread
         rows = torch.arange(len(q))
-        up = torch.where(anchored, spread[rows, greedy], -spread[rows, greedy])
-        q[rows, greedy] = q_min[rows, greedy] + up + bonus
+        q[rows, greedy] = q_min[rows, greedy] + spread[rows, greedy] + bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 
-    def _proposed_actions(self, window, observations, timesteps, previous, bonus, anchored):
+    def _proposed_actions(self, window, observations, timesteps, previous, bonus):
         """Continuous actions: per candidate, the best-Q action among the head's mean and the
         proposals (:func:`proposal_offsets`), banded as :meth:`_plausible_actions` bands the
         discrete ones (the mean in the greedy action's place, ahead by ``bonus``). One forward
@@ -203,8 +197,7 @@ class SteeringActor(Actor):
         q1, q2 = q1.reshape(M, P), q2.reshape(M, P)
         q_min, spread = torch.minimum(q1, q2), self.twin_margin * (q1 - q2).abs()
         q = q_min - spread
-        # offset 0: the head's mean
-        q[:, 0] = q_min[:, 0] + torch.where(anchored, spread[:, 0], -spread[:, 0]) + bonus
+        q[:, 0] = q_min[:, 0] + spread[:, 0] + bonus  # offset 0: the head's mean
         best_q, best = q.max(-1)
         return proposed[torch.arange(M), best], best_q
 

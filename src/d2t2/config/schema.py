@@ -178,8 +178,6 @@ class EvaluationConfig:
 
 
 ACTOR_SELECTS = ("q", "argmax")
-#: which candidates' greedy action (continuous: the head's mean) a twin band favours
-BAND_ANCHORS = ("every_code", "policy_pick")
 #: the critic scores (codes x proposals) actions per env and step: a bound on that forward
 MAX_PROPOSALS = 1024
 
@@ -217,16 +215,11 @@ class ActorConfig:
     twin_margin: float = 1.0
     proposals: int = 16
     proposal_floor: float = 0.5
-    band_anchor: str = "every_code"
 
     def problems(self) -> dict[str, str]:
         out = {}
         if self.select not in ACTOR_SELECTS:
             out["select"] = f"must be one of {', '.join(ACTOR_SELECTS)}, got {self.select!r}"
-        if self.band_anchor not in BAND_ANCHORS:
-            out["band_anchor"] = (
-                f"must be one of {', '.join(BAND_ANCHORS)}, got {self.band_anchor!r}"
-            )
         for name in ("min_prob", "action_min_prob"):
             value = getattr(self, name)
             if not (_number(value) and 0.0 <= value <= 1.0):
