@@ -171,7 +171,7 @@ class StepSampler:
                 picks = np.minimum(
                     np.searchsorted(self._cumulative, u, side="right"), self.candidates.shape[0] - 1
                 )
-            if index >= skip:  # the skipped batches are drawn all the same: the stream is one
+            if index >= skip:  # skipped batches are drawn and dropped: the stream stays the same
                 yield self.candidates[picks]
 
 
