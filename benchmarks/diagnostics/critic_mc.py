@@ -18,7 +18,11 @@ seeds):
 * ``before crash``: mean Q and mean MC return on the last ``NEAR`` steps before a crash
   (2 s of driving), where a critic that sees crashes must be low;
 * ``AUC``: the probability that Q ranks a step within ``NEAR`` steps of a crash below a step
-  of an episode that did not crash (0.5: blind to crashes, 1: perfect).
+  of an episode that did not crash (0.5: blind to crashes, 1: perfect);
+* ``lowest Q``: mean Q, mean MC return and the share of crashed episodes on the ``LOW`` share
+  of steps with the lowest Q, crashed or not. "Before crash" selects steps by their outcome,
+  so its MC return is the crash's, below the expectation from the same states even for an
+  exact critic; this one selects them by Q alone, so a calibrated critic's Q matches G there.
 
 Extra ``key=value`` are pipeline overrides (e.g. ``stages.value.trainer.max_steps=2000``).
 Writes ``benchmarks/results/critic_mc_tailgate.json``. ``--quick``: ``--smoke`` budgets in a
@@ -44,6 +48,8 @@ from d2t2.pipeline import run_pipeline  # noqa: E402
 
 #: steps before a crash counted as "near" it (8 steps of 0.25 s)
 NEAR = 8
+#: the share of steps with the lowest Q whose calibration is checked
+LOW = 0.05
 
 
 def mc_returns(store, gamma: float, final_value: np.ndarray) -> np.ndarray:
@@ -87,6 +93,7 @@ def check(d_mark: str, seed: int, user: dict) -> dict:
     to_end = store.episode_lengths[store.episode_index] - 1 - store.timesteps
     near = crashed & (to_end < NEAR)
     safe = ~crashed
+    lowest = q <= np.quantile(q, LOW)
     return {
         "d_mark": float(d_mark),
         "seed": seed,
@@ -98,6 +105,10 @@ def check(d_mark: str, seed: int, user: dict) -> dict:
         "g_near_crash": float(g[near].mean()) if near.any() else float("nan"),
         "q_safe": float(q[safe].mean()),
         "auc": auc(q[near], q[safe]) if near.any() and safe.any() else float("nan"),
+        "bias_all": float((q - g).mean()),
+        "q_lowest": float(q[lowest].mean()),
+        "g_lowest": float(g[lowest].mean()),
+        "crashed_lowest": float(crashed[lowest].mean()),
     }
 
 
@@ -115,9 +126,10 @@ def main() -> None:
     rows = [check(d, s, user) for d in d_marks for s in seeds]
     print(
         "\n| d_mark | seeds | crash episodes | corr(Q, G) | Q - G, no crash | Q - G, crash | "
-        f"Q / G, last {NEAR} steps before a crash | Q, no crash | AUC |"
+        f"Q / G, last {NEAR} steps before a crash | Q, no crash | AUC | Q - G, every step | "
+        f"Q / G / crashed, the {LOW:.0%} lowest Q |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     summary = []
     for d in d_marks:
         mine = [r for r in rows if r["d_mark"] == float(d)]
@@ -127,10 +139,11 @@ def main() -> None:
             f"| {d} | {len(mine)} | {mean['crash_episodes']:.1%} | {mean['corr']:.3f} | "
             f"{mean['bias_safe']:+.3f} | {mean['bias_crash']:+.3f} | "
             f"{mean['q_near_crash']:.3f} / {mean['g_near_crash']:.3f} | {mean['q_safe']:.3f} | "
-            f"{mean['auc']:.3f} |"
+            f"{mean['auc']:.3f} | {mean['bias_all']:+.3f} | {mean['q_lowest']:.3f} / "
+            f"{mean['g_lowest']:.3f} / {mean['crashed_lowest']:.0%} |"
         )
     write_result(
-        {"overrides": user, "near_steps": NEAR, "rows": rows, "summary": summary},
+        {"overrides": user, "near_steps": NEAR, "low_share": LOW, "rows": rows, "summary": summary},
         "critic_mc_tailgate.json",
         args,
     )
