@@ -15,6 +15,22 @@ from d2t2.home import atomic_write_json
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def run_facts(torch_threads: int) -> dict[str, Any]:
+    """What a timing depends on besides the code: torch's version, its threads, the machine
+    and the day (recorded beside every speed figure)."""
+    import platform
+    import time
+
+    import torch
+
+    return {
+        "torch": torch.__version__,
+        "torch_threads": torch_threads,
+        "machine": platform.machine(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+
+
 def write_result(result: dict[str, Any], name: str, args: argparse.Namespace) -> Path | None:
     """Write and print ``result`` as the options in ``args`` (``out``, ``quick``, ``json``) say;
     returns the file written, if any."""

@@ -31,7 +31,6 @@ JSON object as the last line; its top-level ratios are Hopper's with the largest
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -41,7 +40,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_output import write_result  # noqa: E402
+from bench_output import run_facts, write_result  # noqa: E402
 
 TASKS = {
     # env id: (obs_dim, act_dim, return_scale, rtg target, max_timestep)
@@ -363,10 +362,7 @@ def main() -> None:
         },
         "tasks": rows,
         "actors": actors,
-        "torch": torch.__version__,
-        "torch_threads": 1,
-        "machine": platform.machine(),
-        "date": time.strftime("%Y-%m-%d"),
+        **run_facts(torch_threads=1),
     }
     write_result(result, "eval_speed.json", args)
 

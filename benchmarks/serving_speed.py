@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import threading
 import time
@@ -46,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # tests.mlflow_server
-from bench_output import write_result  # noqa: E402
+from bench_output import run_facts, write_result  # noqa: E402
 from profile_run import fresh_home  # noqa: E402
 
 METHOD = "d2t2-steer-n"
@@ -307,10 +306,7 @@ def main() -> None:
         "batched_replay": replay,
         **results,
         "total_s": time.perf_counter() - start,
-        "torch": torch.__version__,
-        "torch_threads": 1,
-        "machine": platform.machine(),
-        "date": time.strftime("%Y-%m-%d"),
+        **run_facts(torch_threads=1),
     }
     write_result(result, "serving_speed.json", args)
 
