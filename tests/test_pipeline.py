@@ -136,6 +136,14 @@ def test_guidance_stage_cache_follows_the_steering_targets(tmp_path):
     assert a.stages["guidance"].key != b.stages["guidance"].key
 
 
+def _weights(result) -> dict[str, str]:
+    """sha256 of each stage's saved weights."""
+    return {
+        name: hashlib.sha256((r.directory / "model.safetensors").read_bytes()).hexdigest()
+        for name, r in result.stages.items()
+    }
+
+
 @pytest.mark.parametrize(
     ("experiment", "stage", "crash_at"),
     [
@@ -204,13 +212,6 @@ def test_an_interrupted_stage_resumes_to_an_uninterrupted_runs_weights(
         max_results=10,
     )
     assert len(tagged) == 2  # both pipeline runs that used the resumed stage say so
-
-
-def _weights(result) -> dict[str, str]:
-    return {
-        name: hashlib.sha256((r.directory / "model.safetensors").read_bytes()).hexdigest()
-        for name, r in result.stages.items()
-    }
 
 
 def test_a_stage_key_pins_its_weights_whatever_was_cached(tmp_path):
