@@ -160,13 +160,13 @@ class _PeakedValue:
     def __init__(self, peak, disagreement=0.0):
         self.peak, self.disagreement = peak, disagreement
 
-    def twin_q_value(self, observations, actions, timesteps=None, previous=None):
+    def critic_q_value(self, observations, actions, timesteps=None, previous=None):
         q = -((actions[:, 0] - self.peak) ** 2)
         away = (actions[:, 0] - 1.0).abs() * (actions[:, 0] < 2.0)
-        return q, q + self.disagreement * away
+        return torch.stack([q, q + self.disagreement * away])
 
     def q_value(self, observations, actions, timesteps=None, previous=None):
-        return torch.minimum(*self.twin_q_value(observations, actions))
+        return self.critic_q_value(observations, actions).min(0).values
 
 
 def _act_continuous(value, **settings):

@@ -11,6 +11,7 @@ from d2t2.actors import SteeringActor
 from d2t2.bundle import Bundle
 from d2t2.config import ActorConfig, load_experiment
 from d2t2.errors import ConfigError, ModelError
+from d2t2.nn import lower_bound, spread
 from d2t2.stages import PolicyStage
 from d2t2.stages.guidance import build_codebook
 from d2t2.stages.value import ValueStage, corl_reward_scale
@@ -79,18 +80,42 @@ def test_time_relabelled_critic_trains_at_every_time_of_the_horizon():
     assert torch.all(x[:, -1] == 0) and torch.all(done == 1)
 
 
-def test_twin_q_values_are_both_critics_for_every_action_and_none_past_the_horizon():
+def test_critic_q_values_are_every_critic_for_every_action_and_none_past_the_horizon():
     torch.manual_seed(0)
     stage = ValueStage(3, 4, True, hidden_dim=8, time_aware=True, horizon=5).eval()
     obs, steps = torch.randn(6, 3), torch.tensor([0, 1, 2, 3, 4, 5])
-    q1, q2 = stage.twin_q_values(obs, steps)
+    q1, q2 = stage.critic_q_values(obs, steps)
     assert q1.shape == q2.shape == (6, 4) and not torch.equal(q1, q2)
     for a in range(4):
         actions = torch.full((6,), a)
         torch.testing.assert_close(stage.q_value(obs, actions, steps), torch.minimum(q1, q2)[:, a])
+        torch.testing.assert_close(stage.critic_q_value(obs, actions, steps)[1], q2[:, a])
     assert torch.all(q1[-1] == 0) and torch.all(q2[-1] == 0)  # t = horizon: no time left
-    with pytest.raises(ValueError, match="twin_q_values needs discrete actions"):
-        ValueStage(3, 2, False, hidden_dim=8).twin_q_values(obs)
+    with pytest.raises(ValueError, match="critic_q_values needs discrete actions"):
+        ValueStage(3, 2, False, hidden_dim=8).critic_q_values(obs)
+
+
+def test_an_ensemble_of_critics_estimates_its_lower_bound_and_spread_from_every_critic():
+    torch.manual_seed(0)
+    stage = ValueStage(3, 2, False, hidden_dim=8, n_critics=5).eval()
+    obs, actions = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
+    every = stage.critic_q_value(obs, actions)
+    assert every.shape == (5, 6) and len(set(every[:, 0].tolist())) == 5
+    torch.testing.assert_close(
+        stage.q_value(obs, actions), every.mean(0) - every.std(0, correction=0)
+    )
+    # two critics: the lower bound is their minimum and the spread their difference
+    pair = every[:2]
+    torch.testing.assert_close(lower_bound(pair), torch.minimum(pair[0], pair[1]))
+    torch.testing.assert_close(spread(pair), (pair[0] - pair[1]).abs())
+    torch.testing.assert_close(lower_bound(pair), pair.mean(0) - pair.std(0, correction=0))
+    torch.testing.assert_close(spread(pair), 2 * pair.std(0, correction=0))
+    # every critic is trained: each one's loss reaches its weights
+    rewards = torch.randn(6)
+    stage.train()._q_loss(torch.zeros(6), obs, actions, rewards, torch.zeros(6)).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in stage.q_net.parameters())
+    with pytest.raises(ValueError, match="n_critics must be at least 2"):
+        ValueStage(3, 2, False, hidden_dim=8, n_critics=1)
 
 
 class _Hp(dict):
@@ -158,9 +183,9 @@ class _Value:
     def q_value(self, observations, actions, timesteps=None, previous=None):
         return self.q[actions]
 
-    def twin_q_values(self, observations, timesteps=None, previous=None):
+    def critic_q_values(self, observations, timesteps=None, previous=None):
         q = self.q.expand(len(observations), -1)
-        return q.clone(), q + self.disagreement
+        return torch.stack([q, q + self.disagreement])
 
 
 def _act(guidance, q, disagreement=None):

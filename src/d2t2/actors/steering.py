@@ -10,6 +10,7 @@ from d2t2.actors.modes import EvaluationMode, resolve_mode
 from d2t2.conditioning import previous_of_last
 from d2t2.config.schema import ActorConfig
 from d2t2.errors import ModelError
+from d2t2.nn import lower_bound, spread
 
 
 class SteeringActor(Actor):
@@ -164,13 +165,12 @@ class SteeringActor(Actor):
         plausible = probs >= self.action_min_prob
         greedy = probs.argmax(-1)
         plausible[torch.arange(len(probs)), greedy] = True
-        q1, q2 = self.value.twin_q_values(observations, timesteps, previous)  # one forward
-        # the twin critics' disagreement bounds each Q: another action must be better at its
+        # the critics' disagreement bounds each Q: another action must be better at its
         # lower bound than the policy's pick at its upper one (what the data leaves open)
-        q_min, spread = torch.minimum(q1, q2), self.twin_margin * (q1 - q2).abs()
-        q = q_min - spread
+        q_low, band = self._banded(self.value.critic_q_values(observations, timesteps, previous))
+        q = q_low - band
         rows = torch.arange(len(q))
-        q[rows, greedy] = q_min[rows, greedy] + spread[rows, greedy] + bonus
+        q[rows, greedy] = q_low[rows, greedy] + band[rows, greedy] + bonus
         best_q, best_a = q.masked_fill(~plausible, float("-inf")).max(-1)
         return best_a, best_q
 
@@ -188,18 +188,22 @@ class SteeringActor(Actor):
         M, P = len(mean), len(self.offsets)
         proposed = (mean[:, None] + std[:, None] * self.offsets).clamp(-1.0, 1.0)  # (M, P, A)
         proposed = policy.action_scaling.denormalize(proposed)
-        q1, q2 = self.value.twin_q_value(
+        every = self.value.critic_q_value(
             observations.repeat_interleave(P, 0),
             proposed.reshape(M * P, -1),
             timesteps.repeat_interleave(P, 0),
             previous.repeat_interleave(P, 0),
         )
-        q1, q2 = q1.reshape(M, P), q2.reshape(M, P)
-        q_min, spread = torch.minimum(q1, q2), self.twin_margin * (q1 - q2).abs()
-        q = q_min - spread
-        q[:, 0] = q_min[:, 0] + spread[:, 0] + bonus  # offset 0: the head's mean
+        q_low, band = self._banded(every.reshape(len(every), M, P))
+        q = q_low - band
+        q[:, 0] = q_low[:, 0] + band[:, 0] + bonus  # offset 0: the head's mean
         best_q, best = q.max(-1)
         return proposed[torch.arange(M), best], best_q
+
+    def _banded(self, every: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """From every critic's Q (critics first): the critics' estimate (two: their minimum)
+        and the band, ``twin_margin`` times their spread (two: |Q_1 - Q_2|)."""
+        return lower_bound(every), self.twin_margin * spread(every)
 
     def record(self, actions: torch.Tensor, timesteps: torch.Tensor, rewards: np.ndarray) -> None:
         self.history.set("actions", actions)

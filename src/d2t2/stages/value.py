@@ -4,7 +4,7 @@ D2T2 needs an approximately optimal V for eq. 4 (and VDT conditions on V(s_t)); 
 without querying out-of-dataset actions:
 
 * V:     min_V  E[ L2^tau( min_i Q_target_i(s, a) - V(s) ) ]          (expectile regression)
-* Q:     min_Q  E[ (r + gamma (1 - done) V(s') - Q_i(s, a))^2 ]       (twin critics)
+* Q:     min_Q  E[ (r + gamma (1 - done) V(s') - Q_i(s, a))^2 ]       (twin critics, i = 1, 2)
 * actor: max_pi E[ exp(beta (Q_target(s, a) - V(s))) log pi(a | s) ]  (advantage weights <= 100)
 
 with ``L2^tau(u) = |tau - 1(u < 0)| u^2`` and Polyak-averaged target critics. Each loss is one
@@ -39,6 +39,12 @@ stacked frames, as DQN stacks them for the same reason - with s_{-1} = s_0 at an
 first step: the lead's acceleration is in the input. Every caller passes ``previous`` (the
 transitions view carries ``previous_observations``; the evaluation actors keep the last
 observation).
+
+Critic ensemble (``n_critics``, 2 by default: IQL's twins). With more critics, trained alike
+from their own initialisations, min_i above becomes the ensemble's lower bound mean_i - std_i
+(:func:`lower_bound`, which is the minimum for two), and the critics' disagreement, 2 std_i
+(|Q_1 - Q_2| for two), is estimated from n draws instead of one difference: where the data pins
+Q(s, a) down they agree, where it does not they drift apart (the steering actor's band).
 
 Bounded targets (``return_min`` / ``return_max``, reward units, off by default). Where the
 task's returns have known bounds, the Q regression target r + gamma V(s') is clamped to them.
@@ -80,7 +86,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchmetrics import MeanMetric
 
-from d2t2.nn import MLP
+from d2t2.nn import MLP, CriticEnsemble, lower_bound
 from d2t2.stages.common import (
     ActionScaling,
     DataFacts,
@@ -108,31 +114,6 @@ def corl_reward_scale(return_spread: float, max_episode_steps: int) -> float:
 def asymmetric_l2_loss(u: torch.Tensor, expectile: float) -> torch.Tensor:
     """Expectile regression loss ``mean(|tau - 1(u < 0)| u^2)`` (IQL eq. 5)."""
     return torch.mean(torch.abs(expectile - (u < 0).float()) * u**2)
-
-
-class TwinQ(nn.Module):
-    """Two critics. Discrete actions: each outputs Q(s, .) for every action; continuous:
-    Q(s, a) from the concatenated input."""
-
-    def __init__(
-        self, obs_dim: int, action_dim: int, discrete: bool, hidden_dim: int, n_hidden: int
-    ):
-        super().__init__()
-        self.discrete = discrete
-        in_dim, out_dim = (obs_dim, action_dim) if discrete else (obs_dim + action_dim, 1)
-        self.q1 = MLP(in_dim, out_dim, hidden_dim, n_hidden)
-        self.q2 = MLP(in_dim, out_dim, hidden_dim, n_hidden)
-
-    def both(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q_1(s, a), Q_2(s, a): each (B,)."""
-        if self.discrete:
-            index = actions.long()[:, None]
-            return self.q1(obs).gather(1, index)[:, 0], self.q2(obs).gather(1, index)[:, 0]
-        x = torch.cat([obs, actions.reshape(obs.shape[0], -1)], dim=-1)
-        return self.q1(x)[:, 0], self.q2(x)[:, 0]
-
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return torch.minimum(*self.both(obs, actions))
 
 
 class ValueStage(StageModule):
@@ -171,6 +152,7 @@ class ValueStage(StageModule):
         reward_scale: float = 1.0,
         hidden_dim: int = 256,
         n_hidden: int = 2,
+        n_critics: int = 2,
         actor: str = "gaussian",
         lr: float = 3e-4,
         grad_clip: float = 0.0,
@@ -204,7 +186,9 @@ class ValueStage(StageModule):
         state_in = obs_dim * (2 if self.reads_previous else 1)
         critic_in = state_in + (1 if time_aware else 0)
         self.v_net = MLP(critic_in, 1, hidden_dim, n_hidden)
-        self.q_net = TwinQ(critic_in, action_dim, discrete_actions, hidden_dim, n_hidden)
+        self.q_net = CriticEnsemble(
+            critic_in, action_dim, discrete_actions, hidden_dim, n_hidden, n_critics
+        )
         self.q_target = copy.deepcopy(self.q_net).requires_grad_(False)
         # Discrete: logits. Continuous: tanh mean (+ a state-independent log-std, as CORL).
         self.actor = MLP(state_in, action_dim, hidden_dim, n_hidden)
@@ -369,54 +353,50 @@ class ValueStage(StageModule):
         timesteps: torch.Tensor | None = None,
         previous: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """min_i Q_target_i(s, a[, t]) (B,) in reward units, for the actions (B[, A]) in the
-        dataset's units."""
-        return torch.minimum(*self.twin_q_value(observations, actions, timesteps, previous))
+        """The target critics' lower bound (:func:`lower_bound`; two critics: min_i
+        Q_target_i(s, a[, t])) (B,) in reward units, for the actions (B[, A]) in the dataset's
+        units."""
+        return lower_bound(self.critic_q_value(observations, actions, timesteps, previous))
 
     @torch.no_grad()
-    def twin_q_value(
+    def critic_q_value(
         self,
         observations: torch.Tensor,
         actions: torch.Tensor,
         timesteps: torch.Tensor | None = None,
         previous: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q_target_1 and Q_target_2 of the given actions, each (B,) in reward units (their
-        minimum is :meth:`q_value`, their difference the twins' disagreement)."""
+    ) -> torch.Tensor:
+        """Every target critic's Q of the given actions, (n_critics, B) in reward units (their
+        :func:`lower_bound` is :meth:`q_value`, their :func:`spread` the critics'
+        disagreement)."""
         x = self._critic_input(self._state(observations, previous), timesteps)
-        scale = self.hparams.reward_scale
-        q1, q2 = (q / scale for q in self.q_target.both(x, self._critic_actions(actions)))
+        q = self.q_target.every(x, self._critic_actions(actions)) / self.hparams.reward_scale
         done = self._no_time_left(timesteps)
-        if done is None:
-            return q1, q2
-        return q1.masked_fill(done, 0.0), q2.masked_fill(done, 0.0)
+        return q if done is None else q.masked_fill(done, 0.0)
 
     def _critic_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """Actions as the critics and the actor read them: indices, or scaled to [-1, 1]."""
         return actions if self.discrete else self.action_scaling.normalize(actions)
 
     @torch.no_grad()
-    def twin_q_values(
+    def critic_q_values(
         self,
         observations: torch.Tensor,
         timesteps: torch.Tensor | None = None,
         previous: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Discrete actions: Q_target_1 and Q_target_2 for every action at once (each (B, n),
-        reward units; one forward of each critic, :meth:`q_value` is their minimum column by
-        column). Their difference is the twin critics' disagreement, the ensemble's measure of
-        how little the data pins Q(s, a) (the steering actor's ``twin_margin``)."""
+    ) -> torch.Tensor:
+        """Discrete actions: every target critic's Q for every action at once, (n_critics, B,
+        n) in reward units (one forward of each critic; :meth:`q_value` is their
+        :func:`lower_bound` column by column). Their :func:`spread` is the ensemble's measure
+        of how little the data pins Q(s, a) (the steering actor's ``twin_margin``)."""
         if not self.discrete:
             raise ValueError(
-                "twin_q_values needs discrete actions; use q_value(observations, actions)"
+                "critic_q_values needs discrete actions; use critic_q_value(observations, actions)"
             )
         x = self._critic_input(self._state(observations, previous), timesteps)
-        scale = self.hparams.reward_scale
-        q1, q2 = self.q_target.q1(x) / scale, self.q_target.q2(x) / scale
+        q = self.q_target.every(x) / self.hparams.reward_scale
         done = self._no_time_left(timesteps)
-        if done is None:
-            return q1, q2
-        return q1.masked_fill(done[:, None], 0.0), q2.masked_fill(done[:, None], 0.0)
+        return q if done is None else q.masked_fill(done[None, :, None], 0.0)
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
@@ -474,10 +454,10 @@ class ValueStage(StageModule):
         )
 
     def _q_loss(self, next_v, x, actions, rewards, terminals) -> torch.Tensor:
-        """TD regression of both critics to :meth:`_q_targets`."""
+        """TD regression of every critic to :meth:`_q_targets`."""
         targets = self._q_targets(next_v, rewards, terminals)
-        q1, q2 = self.q_net.both(x, actions)
-        return (F.mse_loss(q1, targets) + F.mse_loss(q2, targets)) / 2
+        q = self.q_net.every(x, actions)
+        return sum(F.mse_loss(q_i, targets) for q_i in q) / len(q)
 
     def _actor_loss(self, adv, obs_n, actions) -> torch.Tensor:
         """Advantage-weighted regression: weights exp(beta * A), clamped at 100."""
