@@ -82,3 +82,16 @@ def test_ours_proposes_from_a_gaussian_head_on_continuous_actions_only(task):
     cfg = load_experiment(f"{task}-d2t2-steer-n", {"stages.policy.params.action_loss": "mse"})
     params = stage_params("policy", cfg, prepare_data(cfg).facts, METHODS["d2t2-steer-n"], {})[0]
     assert params["action_loss"] == "mse"  # the config wins
+
+
+def test_ours_critic_is_an_ensemble_of_five_and_iqls_keeps_its_twins():
+    """issue 31: ours' actor reads its band from the critics' spread, so its value stage trains
+    STEERING_CRITICS of them (a rule on the method); IQL's baseline stays IQL as written."""
+    cfg = load_experiment("frozenlake-d2t2-steer-n", SMALL["frozenlake"])
+    facts = prepare_data(cfg).facts
+    assert stage_params("value", cfg, facts, METHODS["d2t2-steer-n"], {})[0]["n_critics"] == 5
+    assert "n_critics" not in value_params("frozenlake")
+    cfg = load_experiment(
+        "frozenlake-d2t2-steer-n", {**SMALL["frozenlake"], "stages.value.params.n_critics": 2}
+    )
+    assert stage_params("value", cfg, facts, METHODS["d2t2-steer-n"], {})[0]["n_critics"] == 2

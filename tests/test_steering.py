@@ -302,9 +302,10 @@ def test_tailgate_ours_has_no_settings_of_its_own_and_a_method_without_a_critic_
 
 
 def test_ours_has_no_per_task_actor_settings_and_they_are_no_stages_params():
-    """issue 30: the twin critics' agreement replaced FrozenLake's q_margin 0.01 and
-    action_min_prob 0 (docs/methods.md); every task's ours acts with the defaults."""
-    assert ActorConfig() == ActorConfig(action_min_prob=0.0, q_margin=0.0, twin_margin=1.0)
+    """issue 30: the critics' agreement replaced FrozenLake's q_margin 0.01 and
+    action_min_prob 0 (docs/methods.md); every task's ours acts with the defaults (issue 31:
+    the band half the five critics' spread)."""
+    assert ActorConfig() == ActorConfig(action_min_prob=0.0, q_margin=0.0, twin_margin=0.5)
     for task in ("frozenlake", "gambling"):
         for method in ("d2t2-steer-n", "d2t2-steer"):
             cfg = load_experiment(f"{task}-{method}")

@@ -192,10 +192,12 @@ class ActorConfig:
     probable code); ``min_prob``: a code is a candidate from this probability under g_zeta (the
     most probable always is); ``action_min_prob``: discrete actions, the critic picks among the
     actions the guided policy gives at least this (0: every action, 1: its greedy one only);
-    ``twin_margin``: discrete actions, each Q gets a band of this many times the twin critics'
-    disagreement on it, and an action other than the guided policy's greedy one is taken only
-    if its lower bound beats the greedy action's upper bound (the critic goes beyond the policy
-    where the data pins Q down; issue 30, docs/methods.md);
+    ``twin_margin``: discrete actions, each Q (the critics' mean less their std) gets a band of
+    this many times the critics' spread on it (twice their std: |Q_1 - Q_2| for two), and an
+    action other than the guided policy's greedy one is taken only if its lower bound beats the
+    greedy action's upper bound (the critic goes beyond the policy where the data pins Q down;
+    issue 30, docs/methods.md). 0.5 with ours' five critics: an alternative's mean less two
+    std must beat the pick's mean (issue 31, docs/methods.md, "A band from five critics");
     ``q_margin``: the critic overrides the policy's own pick only by more than this (the
     return's units);
     ``proposals``: continuous actions with the policy's Gaussian head, the critic picks among
@@ -212,7 +214,7 @@ class ActorConfig:
     min_prob: float = 0.05
     action_min_prob: float = 0.0
     q_margin: float = 0.0
-    twin_margin: float = 1.0
+    twin_margin: float = 0.5
     proposals: int = 16
     proposal_floor: float = 0.5
 

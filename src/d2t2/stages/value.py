@@ -99,6 +99,9 @@ EXP_ADV_MAX = 100.0
 #: IQL's actor temperature on locomotion and on its AntMaze (goal-reaching) tasks (Kostrikov et
 #: al. 2022, appendix B)
 BETA, GOAL_REACHING_BETA = 3.0, 10.0
+#: the critics ours' steering actor reads its band from (issue 31; docs/methods.md, "A band
+#: from five critics"): IQL's baseline keeps its twins
+STEERING_CRITICS = 5
 ACTOR_KINDS = ("gaussian", "deterministic")
 
 
@@ -232,8 +235,12 @@ class ValueStage(StageModule):
         goal-reaching ``beta``; an undiscounted critic (``gamma`` 1) sees the time left
         (``time_aware``), learns every transition at every time (``time_relabel``, which
         follows ``time_aware``) and bounds its targets by the training episodes' return range
-        (``return_min`` / ``return_max``); each only where the config does not set it."""
+        (``return_min`` / ``return_max``); the critic of ours' steering actor is an ensemble of
+        :data:`STEERING_CRITICS` (``n_critics``: the actor's band is their spread); each only
+        where the config does not set it."""
         rules: dict[str, Any] = {"beta": GOAL_REACHING_BETA if facts.binary_rewards else BETA}
+        if method is not None and method.actor == "steering":
+            rules["n_critics"] = STEERING_CRITICS
         if float(configured.get("gamma", 0.99)) == 1.0:
             rules["time_aware"] = True
             if facts.return_max > facts.return_min:
