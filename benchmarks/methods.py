@@ -594,13 +594,20 @@ def print_against(task: str, other: Path, rows: list, conditions: list[str], met
     """These results against another results folder's (``--against``, e.g. the tables before a
     change of defaults), per condition, metric and method: both means +- s.e., the paired
     difference over the seeds both have, and whether this one is worse than the other by more
-    than the other's standard error (``fell``)."""
+    than the other's standard error (``fell``); the other's files only for the seeds of
+    ``rows``."""
     from d2t2.evaluation.metrics import mean_se
 
     files = sorted((other / "methods" / task).glob("*.json"))
     if not files:
         sys.exit(f"--against {other}: no results under {other / 'methods' / task}")
-    before = {(r["condition"], r["seed"]): r for r in (json.loads(f.read_text()) for f in files)}
+    # the same seeds as these rows (``report --seeds`` filters both sides)
+    seeds = {r["seed"] for r in rows}
+    before = {
+        (r["condition"], r["seed"]): r
+        for r in (json.loads(f.read_text()) for f in files)
+        if r["seed"] in seeds
+    }
     for metric in TASKS[task]["metrics"]:
         sign = -1.0 if metric in LOWER_IS_BETTER else 1.0
         print(f"\n### {task}: {metric}, these results against {other} (paired over seeds)\n")

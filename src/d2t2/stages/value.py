@@ -4,7 +4,7 @@ D2T2 needs an approximately optimal V for eq. 4 (and VDT conditions on V(s_t)); 
 without querying out-of-dataset actions:
 
 * V:     min_V  E[ L2^tau( min_i Q_target_i(s, a) - V(s) ) ]          (expectile regression)
-* Q:     min_Q  E[ (r + gamma (1 - done) V(s') - Q_i(s, a))^2 ]       (twin critics, i = 1, 2)
+* Q:     min_Q  E[ (r + gamma (1 - done) V(s') - Q_i(s, a))^2 ]       (i = 1 .. n_critics; twins)
 * actor: max_pi E[ exp(beta (Q_target(s, a) - V(s))) log pi(a | s) ]  (advantage weights <= 100)
 
 with ``L2^tau(u) = |tau - 1(u < 0)| u^2`` and Polyak-averaged target critics. Each loss is one
