@@ -22,6 +22,11 @@ stages:
     config: latent
   policy:
     config: policy
+    trainer:
+      # issue 31: at the recipe tasks' 500 updates every transformer here stays below the data's
+      # 98.5 (BC 80.5, ours 88.8 on umaze); at 2000 ours rises to 93.9 on the same stages
+      # (docs/results.md, PointMaze). Every policy method of this task trains this budget.
+      max_steps: 2000
 evaluation:
   episodes: 50
   num_envs: 10
