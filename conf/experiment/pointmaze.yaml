@@ -23,9 +23,9 @@ stages:
   policy:
     config: policy
     trainer:
-      # issue 31: at the recipe tasks' 500 updates every transformer here stays below the data's
-      # 98.5 (BC 80.5, ours 88.8 on umaze); at 2000 ours rises to 93.9 on the same stages
-      # (docs/results.md, PointMaze). Every policy method of this task trains this budget.
+      # issue 31: at the recipe tasks' 500 updates every transformer here stayed well below the
+      # data's 98.5 on umaze (BC 80.5, D2T2 92.7, ours 88.8); at 2000 each gains (BC 92.5, D2T2
+      # 95.3, ours 93.9; docs/results.md, first section). Every policy method of the task.
       max_steps: 2000
 evaluation:
   episodes: 50
