@@ -171,7 +171,7 @@ QUICK_RUNS = {
         "IQL - BC, paired",
     ),
     "diagnostics/steering_settings.py": (
-        ["gambling", "choice", "0", "0:0.1,twin_margin=2:q_margin=0"],
+        ["gambling", "choice", "0", "0:0.1,twin_margin=2:q_margin=0", "--method", "d2t2-steer-n"],
         "mean over 1 seeds",
     ),
     "diagnostics/tailgate_iql.py": (["30", "0", "0.7"], "d_mark 30 seed 0 expectile 0.7"),

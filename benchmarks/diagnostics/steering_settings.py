@@ -2,13 +2,13 @@
 FrozenLake").
 
     python benchmarks/diagnostics/steering_settings.py TASK CONDITION SEEDS SETTINGS [key=value ...]
-        [--quick]
+        [--method d2t2-steer] [--quick]
 
     e.g. ... frozenlake 1.0 0,1,2,3,4 0:0.1,0.01:0.1,twin_margin=1,twin_margin=2
 
 For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
-``d2t2-steer-n`` on the dataset of ``benchmarks/methods.py`` TASK / CONDITION as that script
-does, then evaluates the *same* bundle on that script's evaluation episodes once per setting
+``d2t2-steer-n`` (or ``--method``'s, one of ours) on the dataset of ``benchmarks/methods.py``
+TASK / CONDITION as that script does, then evaluates the *same* bundle on that script's evaluation episodes once per setting
 ``KEY=VALUE[:KEY=VALUE ...]`` (the experiment's ``actor:`` settings, docs/methods.md; the
 others the bundle's), or the positional ``q_margin:action_min_prob[:min_prob]`` of the
 measurements before issue 30 (``twin_margin`` 0 then; ``min_prob`` defaults to the bundle's),
@@ -50,14 +50,23 @@ def actor_settings(item: str) -> dict:
 
 
 def main() -> None:
-    if len(sys.argv) < 5:
+    args, method = sys.argv[1:], "d2t2-steer-n"
+    if "--method" in args:
+        at = args.index("--method")
+        method = args[at + 1]
+        del args[at : at + 2]
+    if method not in ("d2t2-steer-n", "d2t2-steer"):
+        sys.exit(
+            f"--method {method}: the settings are ours' actor's; use d2t2-steer-n or d2t2-steer"
+        )
+    if len(args) < 4:
         sys.exit(__doc__.split("\n\n")[1])
-    task, condition = sys.argv[1], sys.argv[2]
-    seeds = [int(s) for s in sys.argv[3].split(",")]
-    settings = sys.argv[4].split(",")
-    overrides = dict(kv.split("=", 1) for kv in sys.argv[5:])
+    task, condition = args[0], args[1]
+    seeds = [int(s) for s in args[2].split(",")]
+    settings = args[3].split(",")
+    overrides = dict(kv.split("=", 1) for kv in args[4:])
     spec = methods.TASKS[task]
-    experiment, extra = methods.experiment_of(spec["experiment"], "d2t2-steer-n")
+    experiment, extra = methods.experiment_of(spec["experiment"], method)
     rows, crashes = {}, {}
     for seed in seeds:
         base = methods.combo_overrides(task, condition, seed, overrides)

@@ -39,9 +39,14 @@ MANIFEST = "manifest.json"
 PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".ckpt", ".bin", ".joblib")
 #: The steering actor's settings were guidance-stage parameters before the experiment's
 #: ``actor:`` section: a bundle of then has them in its guidance module's hparams, and its actor
-#: took these where one was absent (the greedy action only, no margin).
+#: took these where one was absent (the greedy action only, no margin, min_prob 0.05).
 LEGACY_ACTOR_PARAMS = ("select", "min_prob", "action_min_prob", "q_margin")
-LEGACY_ACTOR_DEFAULTS = {"action_min_prob": 1.0, "q_margin": 0.0, "twin_margin": 0.0}
+LEGACY_ACTOR_DEFAULTS = {
+    "min_prob": 0.05,
+    "action_min_prob": 1.0,
+    "q_margin": 0.0,
+    "twin_margin": 0.0,
+}
 #: what a recorded ``actor`` section without these keys acted with (the defaults before issue 30)
 ACTOR_DEFAULTS_BEFORE_TWIN_MARGIN = {"action_min_prob": 0.1, "twin_margin": 0.0}
 
