@@ -335,5 +335,7 @@ def test_actor_settings_override_what_a_bundle_recorded_and_older_bundles_keep_t
     # was absent what its actor did then (the greedy action only, no margin)
     older = Bundle(tmp_path, {}, legacy_actor={"select": "q", "min_prob": 0.2})
     assert older.actor == ActorConfig(min_prob=0.2, action_min_prob=1.0, twin_margin=0.0)
+    # ... whose candidates started at 0.05, the default then (0.2 since issue 31)
+    assert Bundle(tmp_path, {}, legacy_actor={"select": "q"}).actor.min_prob == 0.05
     with pytest.raises(ModelError, match=r"manifest.json: actor\.q_margin"):
         _ = Bundle(tmp_path, {"actor": {"q_margin": -1}}).actor

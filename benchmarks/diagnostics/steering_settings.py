@@ -8,15 +8,15 @@ FrozenLake").
 
 For each seed, trains (or loads from the stage cache under $D2T2_HOME, default /tmp/d2t2-bench)
 ``d2t2-steer-n`` (or ``--method``'s, one of ours) on the dataset of ``benchmarks/methods.py``
-TASK / CONDITION as that script does, then evaluates the *same* bundle on that script's evaluation episodes once per setting
-``KEY=VALUE[:KEY=VALUE ...]`` (the experiment's ``actor:`` settings, docs/methods.md; the
-others the bundle's), or the positional ``q_margin:action_min_prob[:min_prob]`` of the
-measurements before issue 30 (``twin_margin`` 0 then; ``min_prob`` defaults to the bundle's),
-and prints the success rate
-(PointMaze: the normalised score; Tailgate and gambling: the mean return) per seed and the
-mean over seeds. The settings are applied at evaluation only,
-so the policy and g_zeta are the same for every setting; the method's config values are what the
-stages were trained with. Extra ``key=value`` are pipeline overrides.
+TASK / CONDITION as that script does, then evaluates the *same* bundle on that script's
+evaluation episodes once per setting ``KEY=VALUE[:KEY=VALUE ...]`` (the experiment's
+``actor:`` settings, docs/methods.md; the others the bundle's), or the positional
+``q_margin:action_min_prob[:min_prob]`` of the measurements before issue 30 (``twin_margin`` 0
+then; ``min_prob`` defaults to the bundle's), and prints the success rate (PointMaze: the
+normalised score; Tailgate and gambling: the mean return) per seed and the mean over seeds. The
+settings are applied at evaluation only, so the policy and g_zeta are the same for every
+setting; the method's config values are what the stages were trained with. Extra
+``key=value`` are pipeline overrides.
 
 A seed trained here gets the same stages as the same seed in ``benchmarks/methods.py`` (a
 stage's weights are a function of its cache key, docs/tracking.md). ``--quick``: ``--smoke``
