@@ -53,7 +53,7 @@ def main() -> None:
     args, method = sys.argv[1:], "d2t2-steer-n"
     if "--method" in args:
         at = args.index("--method")
-        method = args[at + 1]
+        method = args[at + 1] if at + 1 < len(args) else ""
         del args[at : at + 2]
     if method not in ("d2t2-steer-n", "d2t2-steer"):
         sys.exit(

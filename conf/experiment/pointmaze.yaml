@@ -25,7 +25,8 @@ stages:
     trainer:
       # issue 31: at the recipe tasks' 500 updates every transformer here stayed well below the
       # data's 98.5 on umaze (BC 80.5, D2T2 92.7, ours 88.8); at 2000 each gains (BC 92.5, D2T2
-      # 95.3, ours 93.9; docs/results.md, first section). Every policy method of the task.
+      # 95.3, ours 93.9 at the actor's min_prob of then; docs/results.md, "PointMaze's policies
+      # at 2000 updates"). Every policy method of the task.
       max_steps: 2000
 evaluation:
   episodes: 50

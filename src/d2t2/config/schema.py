@@ -194,7 +194,8 @@ class ActorConfig:
     ranking of the codes g_zeta finds unlikely is what it gets wrong (umaze without the VAE
     94.2 at 0.05, 95.7 at 0.2, 86.4 at 0.01), and FrozenLake, gambling and Tailgate score the
     same at both (docs/methods.md, "Which codes are candidates"); ``action_min_prob``:
-    discrete actions, the critic picks among the actions the guided policy gives at least this (0: every action, 1: its greedy one only);
+    discrete actions, the critic picks among the actions the guided policy gives at least this
+    (0: every action, 1: its greedy one only);
     ``twin_margin``: discrete actions, each Q (the critics' mean less their std) gets a band of
     this many times the critics' spread on it (twice their std: |Q_1 - Q_2| for two), and an
     action other than the guided policy's greedy one is taken only if its lower bound beats the
