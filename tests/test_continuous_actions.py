@@ -169,10 +169,18 @@ class _PeakedValue:
         return self.critic_q_value(observations, actions).min(0).values
 
 
-def _act_continuous(value, **settings):
+class _PeakedValueWithActor(_PeakedValue):
+    """:class:`_PeakedValue` whose own (IQL) actor takes the action at the peak."""
+
+    def act(self, observations, previous=None):
+        return torch.full((len(observations), 1), self.peak)
+
+
+def _act_continuous(value, guidance=None, **settings):
     # floor 2 (two standard deviations) unless said: room to see where the pick goes
     settings = ActorConfig(**{"twin_margin": 0.0, "proposal_floor": 2.0, **settings})
-    actor = SteeringActor(_GaussianPolicy(), _Guidance(), value, num_envs=2, settings=settings)
+    guidance = guidance or _Guidance()
+    actor = SteeringActor(_GaussianPolicy(), guidance, value, num_envs=2, settings=settings)
     actor.begin(np.ones(2, dtype=bool))
     return actor.act(torch.zeros(2, 2), torch.zeros(2, dtype=torch.long)), actor
 
@@ -207,11 +215,31 @@ def test_the_twin_band_keeps_the_gaussian_mean_where_the_critics_disagree():
     assert 1.2 < float(action[0, 0]) < 1.8
 
 
+def test_the_value_stages_own_action_joins_the_proposals_onto_its_floor():
+    # one candidate code (0: mean 1.0, std 0.4 in the dataset's units); Q and IQL's actor
+    # both at 3.0, five standard deviations out; the proposals reach one (1.4)
+    value, one_code = _PeakedValueWithActor(3.0), _Guidance(probs=(1.0, 0.0))
+    assert ActorConfig().value_actor_floor == 0.0  # left out by default
+    action, _ = _act_continuous(value, one_code, proposal_floor=0.5)
+    assert float(action.max()) <= 1.4 + 1e-5
+    # pulled in onto 2 nats: two standard deviations along its direction
+    action, _ = _act_continuous(value, one_code, proposal_floor=0.5, value_actor_floor=2.0)
+    torch.testing.assert_close(action[:, 0], torch.tensor([1.8, 1.8]))
+    # a floor beyond it: the value stage's action itself
+    action, _ = _act_continuous(value, one_code, proposal_floor=0.5, value_actor_floor=50.0)
+    torch.testing.assert_close(action[:, 0], torch.tensor([3.0, 3.0]))
+    # the mean only (no proposals): nothing joins
+    action, _ = _act_continuous(value, one_code, proposals=0, value_actor_floor=50.0)
+    torch.testing.assert_close(action[:, 0], torch.tensor([1.0, 1.0]))
+
+
 def test_proposal_settings_are_checked():
     with pytest.raises(ConfigError, match=r"actor\.proposals: must be an integer"):
         load_experiment("tailgate-d2t2-steer-n", {"actor.proposals": -1})
     with pytest.raises(ConfigError, match=r"actor\.proposal_floor: must be >= 0"):
         load_experiment("tailgate-d2t2-steer-n", {"actor.proposal_floor": -0.5})
+    with pytest.raises(ConfigError, match=r"actor\.value_actor_floor: must be >= 0"):
+        load_experiment("tailgate-d2t2-steer-n", {"actor.value_actor_floor": -1})
 
 
 @pytest.mark.slow

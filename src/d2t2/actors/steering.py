@@ -47,7 +47,7 @@ class SteeringActor(Actor):
 
     ``settings`` (:class:`d2t2.config.ActorConfig`, the experiment's ``actor:`` section as the
     bundle recorded it) holds ``min_prob``, ``action_min_prob``, ``select``, ``q_margin``,
-    ``twin_margin``, ``proposals`` and ``proposal_floor``.
+    ``twin_margin``, ``proposals``, ``proposal_floor`` and ``value_actor_floor``.
     """
 
     def __init__(
@@ -92,6 +92,7 @@ class SteeringActor(Actor):
             int(hp.action_dim),
             float(settings.proposal_floor),
         )
+        self.value_actor_floor = float(settings.value_actor_floor) if stochastic else 0.0
         #: the chosen code's index per row at the last step (diagnostics)
         self.chosen: torch.Tensor | None = None
 
@@ -186,8 +187,15 @@ class SteeringActor(Actor):
             return actions, self.value.q_value(observations, actions, timesteps, previous) + bonus
         mean, std = policy.action_gaussian(window)  # (M, A) each, in [-1, 1] units
         M, P = len(mean), len(self.offsets)
-        proposed = (mean[:, None] + std[:, None] * self.offsets).clamp(-1.0, 1.0)  # (M, P, A)
-        proposed = policy.action_scaling.denormalize(proposed)
+        proposed = mean[:, None] + std[:, None] * self.offsets  # (M, P, A)
+        if self.value_actor_floor:  # the value stage's IQL action, onto the head's floor
+            theirs = policy.action_scaling.normalize(self.value.act(observations, previous))
+            z = onto_floor(
+                (theirs.to(mean.dtype) - mean) / std.clamp(min=1e-6), self.value_actor_floor
+            )
+            proposed = torch.cat([proposed, (mean + std * z)[:, None]], 1)
+            P += 1
+        proposed = policy.action_scaling.denormalize(proposed.clamp(-1.0, 1.0))
         every = self.value.critic_q_value(
             observations.repeat_interleave(P, 0),
             proposed.reshape(M * P, -1),
@@ -218,10 +226,16 @@ def proposal_offsets(count: int, action_dim: int, floor: float) -> torch.Tensor:
     if not count:
         return zero
     z = torch.randn(count, action_dim, generator=torch.Generator().manual_seed(0))
+    return torch.cat([zero, onto_floor(z, floor)])
+
+
+def onto_floor(z: torch.Tensor, floor: float) -> torch.Tensor:
+    """Offsets ``z`` (..., A) in standard deviations, those whose log-likelihood is more than
+    ``floor`` nats below the mode's (|z|^2 / 2 > floor) pulled in along their direction onto
+    the floor, radius sqrt(2 floor)."""
     radius = z.norm(dim=-1, keepdim=True)
     limit = (2.0 * floor) ** 0.5
-    z = torch.where(radius > limit, z * limit / radius.clamp(min=1e-12), z)
-    return torch.cat([zero, z])
+    return torch.where(radius > limit, z * limit / radius.clamp(min=1e-12), z)
 
 
-__all__ = ["SteeringActor", "proposal_offsets"]
+__all__ = ["SteeringActor", "onto_floor", "proposal_offsets"]

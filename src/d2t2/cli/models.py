@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
 from pathlib import Path
 
 from d2t2.actors.modes import EVALUATION_MODES
 from d2t2.cli.common import MLFLOW_PREFIXES, echo, json_flag, print_json_last
+from d2t2.config.schema import ActorConfig
 from d2t2.errors import ConfigError
 
 
@@ -49,9 +51,9 @@ def _actor_flag(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         help=(
-            "ours: a steering actor setting over the bundle's (repeatable; select, min_prob, "
-            "action_min_prob, q_margin, twin_margin), e.g. --actor twin_margin=2; nothing is "
-            "retrained"
+            "ours: a steering actor setting over the bundle's (repeatable; "
+            f"{', '.join(f.name for f in fields(ActorConfig))}), e.g. --actor twin_margin=2; "
+            "nothing is retrained"
         ),
     )
 

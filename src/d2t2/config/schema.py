@@ -212,7 +212,13 @@ class ActorConfig:
     place. 0.5 from the screen of docs/methods.md ("Continuous actions: propose, then pick"):
     level with 1-2 on Tailgate, where the critic's pick is what keeps the car off the lead, and
     3 points below the mean alone on PointMaze, where picks further out are exploited (smaller
-    floors lose less there and more on Tailgate)."""
+    floors lose less there and more on Tailgate);
+    ``value_actor_floor``: continuous actions with the Gaussian head, the value stage's own
+    actor's action (IQL's) joins each candidate code's proposals, pulled in onto at most this
+    many nats below the head's mode (2: two standard deviations); 0, the default, leaves it
+    out. Screened only, not in the tables (docs/methods.md, "Which codes are candidates"): at
+    2 ours reached IQL on PointMaze umaze, on held-out seeds too, and Tailgate d_mark 50 lost
+    0.8 points of crash rate; without the floor it crashes twice as often there."""
 
     select: str = "q"
     min_prob: float = 0.2
@@ -221,6 +227,7 @@ class ActorConfig:
     twin_margin: float = 0.5
     proposals: int = 16
     proposal_floor: float = 0.5
+    value_actor_floor: float = 0.0
 
     def problems(self) -> dict[str, str]:
         out = {}
@@ -230,7 +237,7 @@ class ActorConfig:
             value = getattr(self, name)
             if not (_number(value) and 0.0 <= value <= 1.0):
                 out[name] = f"must be in [0, 1], got {value!r}"
-        for name in ("q_margin", "twin_margin", "proposal_floor"):
+        for name in ("q_margin", "twin_margin", "proposal_floor", "value_actor_floor"):
             value = getattr(self, name)
             if not (_number(value) and value >= 0.0):
                 out[name] = f"must be >= 0, got {value!r}"
