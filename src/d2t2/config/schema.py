@@ -217,8 +217,9 @@ class ActorConfig:
     actor's action (IQL's) joins each candidate code's proposals, pulled in onto at most this
     many nats below the head's mode (2: two standard deviations); 0, the default, leaves it
     out. Screened only, not in the tables (docs/methods.md, "Which codes are candidates"): at
-    2 ours reached IQL on PointMaze umaze, on held-out seeds too, and Tailgate d_mark 50 lost
-    0.8 points of crash rate; without the floor it crashes twice as often there."""
+    2 ours met issue 31's umaze target (IQL less one s.e.), on held-out seeds too, and
+    Tailgate d_mark 50 crashed 0.8 points more; IQL's action unpulled crashes twice as often
+    there."""
 
     select: str = "q"
     min_prob: float = 0.2
