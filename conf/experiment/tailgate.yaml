@@ -27,13 +27,6 @@ stages:
     config: latent
   policy:
     config: policy
-    trainer:
-      # issue 31: at the recipe tasks' 500 updates ours' d_mark-50 policy depends on the CPU
-      # it trained on (seed 2 crashed in 26% of its episodes on one CPU kind, 7% on another);
-      # at 2000 ours is 0.636 / 5.0% crashes there over 5 seeds (0.620 / 9.6% at 500, 0.602 /
-      # 10.6% at 1000; docs/methods.md, "The policy's budget on Tailgate"). As on PointMaze,
-      # every policy method of this task trains this budget.
-      max_steps: 2000
 evaluation:
   episodes: 100
   num_envs: 10
