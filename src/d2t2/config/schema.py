@@ -216,9 +216,10 @@ class ActorConfig:
     ``value_actor_floor``: continuous actions with the Gaussian head, the value stage's own
     actor's action (IQL's) joins each candidate code's proposals, pulled in onto at most this
     many nats below the head's mode (2: two standard deviations); 0, the default, leaves it
-    out. Screened only, not in the tables (docs/methods.md, "Which codes are candidates"): at
-    2 ours met issue 31's umaze target (IQL less one s.e.), on held-out seeds too, and
-    Tailgate d_mark 50 crashed 0.8 points more; IQL's action unpulled crashes twice as often
+    out, and so does ``proposals`` 0 (the mean only). Screened only, not in the tables
+    (docs/methods.md, "Which codes are candidates"): at 2 ours met issue 31's umaze target
+    (IQL less one s.e.), on held-out seeds too, and Tailgate d_mark 50 crashed 0.8-2.0 points
+    more at every policy budget screened; IQL's action unpulled crashes twice as often
     there."""
 
     select: str = "q"
