@@ -219,8 +219,8 @@ class ActorConfig:
     out, and so does ``proposals`` 0 (the mean only). Screened only, not in the tables
     (docs/methods.md, "Which codes are candidates"): at 2 ours met issue 31's umaze target
     (IQL less one s.e.), on held-out seeds too, and Tailgate d_mark 50 crashed 0.8-2.0 points
-    more at every policy budget screened; IQL's action unpulled crashes twice as often
-    there."""
+    more at the policy budgets screened (500, 2000, 3000); IQL's action unpulled crashes twice
+    as often there."""
 
     select: str = "q"
     min_prob: float = 0.2
