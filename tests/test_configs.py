@@ -160,6 +160,8 @@ def test_params_the_data_or_the_method_decide_are_refused(override):
         ("torch_threads=0", "torch_threads"),
         ("stages.policy.trainer.max_steps=-5", "max_steps"),
         ("stages.policy.trainer.max_steps=0", "max_steps"),
+        ("stages.policy.trainer.ema_decay=1", "trainer.ema_decay"),
+        ("stages.value.trainer.ema_decay=0", "trainer.ema_decay"),
         ("stages.policy.params.n_layer=0", "params.n_layer"),
         ("stages.guidance.params.n_layer=-1", "params.n_layer"),
         ("stages.latent.params.latent_dim=0", "params.latent_dim"),

@@ -145,22 +145,25 @@ def _weights(result) -> dict[str, str]:
 
 
 @pytest.mark.parametrize(
-    ("experiment", "stage", "crash_at"),
+    ("experiment", "stage", "crash_at", "extra"),
     [
-        ("gambling-bc", "policy", 7),  # mid-epoch (4 batches an epoch): resumes at step 6
-        ("gambling-bc", "policy", 5),  # resumes at step 4, an epoch's end
-        ("gambling-d2t2", "latent", 7),  # the VAE draws from the global generator
-        ("frozenlake-iql", "value", 7),  # the time-aware critic draws the steps it reads
+        ("gambling-bc", "policy", 7, ()),  # mid-epoch (4 batches an epoch): resumes at step 6
+        ("gambling-bc", "policy", 5, ()),  # resumes at step 4, an epoch's end
+        # the checkpoint holds the average as the weights and the live ones beside it
+        ("gambling-bc", "policy", 7, ("stages.policy.trainer.ema_decay=0.5",)),
+        ("gambling-d2t2", "latent", 7, ()),  # the VAE draws from the global generator
+        ("frozenlake-iql", "value", 7, ()),  # the time-aware critic draws the steps it reads
     ],
 )
 def test_an_interrupted_stage_resumes_to_an_uninterrupted_runs_weights(
-    experiment, stage, crash_at, tmp_path, monkeypatch
+    experiment, stage, crash_at, extra, tmp_path, monkeypatch
 ):
     from d2t2.stages import STAGES
 
     overrides = [f"stages.{stage}.trainer.max_steps=8", f"stages.{stage}.params.dropout=0.1"]
     if stage != "policy":
         overrides.pop()
+    overrides += extra
     uninterrupted = run_pipeline(
         experiment, overrides, smoke=True, home=tmp_path / "whole", progress=False
     )
@@ -243,6 +246,50 @@ def test_a_stage_key_pins_its_weights_whatever_was_cached(tmp_path):
         n: r.key for n, r in fresh.stages.items()
     }
     assert _weights(after_iql) == weights
+
+
+def test_ema_decay_ends_the_stage_with_the_average_of_its_steps_weights(tmp_path, monkeypatch):
+    """``trainer.ema_decay`` d: the saved weights are w_1 after the first update and d * avg
+    + (1 - d) * w_t after each next one, of the live weights w_t; ``fit.yaml`` names the
+    callback, so `d2t2 fit` retrains the same average."""
+    import torch
+    from safetensors.torch import load_file
+
+    from d2t2.stages import PolicyStage
+
+    steps: list[dict[str, torch.Tensor]] = []
+    monkeypatch.setattr(
+        PolicyStage,
+        "on_train_batch_end",
+        lambda self, *a: steps.append({n: p.detach().clone() for n, p in self.named_parameters()}),
+    )
+    overrides = ["stages.policy.trainer.max_steps=6", "stages.policy.trainer.ema_decay=0.5"]
+    result = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
+    assert len(steps) == 6
+    average = dict(steps[0])
+    for live in steps[1:]:
+        average = {n: 0.5 * average[n] + 0.5 * live[n] for n in average}
+    saved = load_file(result.stages["policy"].directory / "model.safetensors")
+    assert all(torch.allclose(saved[n], average[n], atol=1e-6) for n in average)
+    assert not all(torch.equal(saved[n], steps[-1][n]) for n in average)
+
+    plain = run_pipeline("gambling-bc", overrides[:1], smoke=True, home=tmp_path, progress=False)
+    assert plain.stages["policy"].key != result.stages["policy"].key
+    fit = yaml.safe_load((result.stages["policy"].directory / "fit.yaml").read_text())
+    assert fit["trainer"]["callbacks"] == [
+        {
+            "class_path": "lightning.pytorch.callbacks.EMAWeightAveraging",
+            "init_args": {"decay": 0.5, "use_buffers": False},
+        }
+    ]
+    plain_fit = yaml.safe_load((plain.stages["policy"].directory / "fit.yaml").read_text())
+    assert "callbacks" not in plain_fit["trainer"]
+    monkeypatch.setenv("D2T2_HOME", str(tmp_path))
+    policy = result.stages["policy"].directory
+    assert main(["fit", "--config", str(policy / "fit.yaml")]) == 0
+    (checkpoint,) = (policy / "fit").glob("*/*/checkpoints/*.ckpt")
+    refit = torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
+    assert all(torch.equal(refit[k], saved[k]) for k in saved)
 
 
 def test_value_stage_budget_counts_whole_updates(tmp_path):

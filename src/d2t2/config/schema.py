@@ -114,6 +114,10 @@ class TrainerConfig:
     devices: Any = 1
     precision: str = "32-true"
     log_every_n_steps: int = 50
+    #: the weights the stage ends with are an exponential moving average of its training
+    #: steps' with this decay (Lightning's EMAWeightAveraging, averaged after every step);
+    #: null: the last step's
+    ema_decay: float | None = None
 
     def problems(self) -> dict[str, str]:
         out = {}
@@ -127,6 +131,8 @@ class TrainerConfig:
             out["precision"] = f"must be one of {PRECISIONS}, got {self.precision!r}"
         if self.log_every_n_steps < 1:
             out["log_every_n_steps"] = f"must be >= 1, got {self.log_every_n_steps}"
+        if self.ema_decay is not None and not 0 < self.ema_decay < 1:
+            out["ema_decay"] = f"must be in (0, 1) (or null for none), got {self.ema_decay}"
         if self.devices != 1:
             # a second device makes Lightning start DDP workers that rerun the whole command
             # and wait on the stage lock the first process holds

@@ -14,7 +14,7 @@ import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.callbacks import Callback, WeightAveraging
 
 from d2t2.config.load import to_dict
 from d2t2.config.schema import ExperimentConfig
@@ -44,7 +44,16 @@ class RungEvaluations(Callback):
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = int(trainer.global_step)
         if step in self.steps:
-            metrics = self.evaluate(pl_module)
+            # under ``trainer.ema_decay`` the stage ends with the averaged weights: evaluate
+            # those, swapped in and back as Lightning does for a validation epoch
+            averaging = [c for c in trainer.callbacks if isinstance(c, WeightAveraging)]
+            for callback in averaging:
+                callback.on_validation_epoch_start(trainer, pl_module)
+            try:
+                metrics = self.evaluate(pl_module)
+            finally:
+                for callback in averaging:
+                    callback.on_validation_epoch_end(trainer, pl_module)
             atomic_write_json(self.record, {**self.saved(), str(step): metrics})
             self.report(step, metrics)
 
