@@ -263,12 +263,30 @@ def test_ema_decay_ends_the_stage_with_the_average_of_its_steps_weights(tmp_path
         "on_train_batch_end",
         lambda self, *a: steps.append({n: p.detach().clone() for n, p in self.named_parameters()}),
     )
+    # an ASHA rung at step 3 evaluates the average of steps 1-3, then training goes on
+    at_rung = []
+    monkeypatch.setattr(
+        "d2t2.pipeline.run.evaluate_live_stage",
+        lambda run, modules, stage: (
+            at_rung.append({n: p.detach().clone() for n, p in stage.named_parameters()}) or {}
+        ),
+    )
     overrides = ["stages.policy.trainer.max_steps=6", "stages.policy.trainer.ema_decay=0.5"]
-    result = run_pipeline("gambling-bc", overrides, smoke=True, home=tmp_path, progress=False)
-    assert len(steps) == 6
-    average = dict(steps[0])
+    result = run_pipeline(
+        "gambling-bc",
+        overrides,
+        smoke=True,
+        home=tmp_path,
+        progress=False,
+        rungs=[3, 6],
+        report=lambda step, metrics: None,
+    )
+    assert len(steps) == 6 and len(at_rung) == 1
+    averages = [dict(steps[0])]
     for live in steps[1:]:
-        average = {n: 0.5 * average[n] + 0.5 * live[n] for n in average}
+        averages.append({n: 0.5 * averages[-1][n] + 0.5 * live[n] for n in live})
+    assert all(torch.allclose(at_rung[0][n], averages[2][n], atol=1e-6) for n in at_rung[0])
+    average = averages[-1]
     saved = load_file(result.stages["policy"].directory / "model.safetensors")
     assert all(torch.allclose(saved[n], average[n], atol=1e-6) for n in average)
     assert not all(torch.equal(saved[n], steps[-1][n]) for n in average)

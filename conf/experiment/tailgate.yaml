@@ -31,8 +31,8 @@ stages:
       # issue 31: every policy method of this task ends with an exponential moving average of
       # its weights (~ the last 100 updates). At d_mark 50 one seed's last-step policy crashed
       # in ~30% of its episodes, a different seed at each budget tried (500 to 3000 updates);
-      # averaged, every seed crashes in 5-7% at 500 and at 3000 (docs/methods.md, "The
-      # policy's budget on Tailgate d_mark 50")
+      # averaged, every seed crashes in 5-7% at 500 and at 3000 (docs/methods.md, "An
+      # average of the policy's weights")
       ema_decay: 0.99
 evaluation:
   episodes: 100
