@@ -355,7 +355,7 @@ def write_fit_config(plan: StagePlan, dm) -> Path:
         "trainer": {
             **trainer_settings(plan, dm.batches_per_epoch),
             "default_root_dir": str(directory / "fit"),
-            **({"callbacks": averaging} if (averaging := weight_averaging(plan.trainer)) else {}),
+            **({"callbacks": [averaging]} if (averaging := weight_averaging(plan.trainer)) else {}),
         },
         # the seed the stage's training starts from in `d2t2 run` (:func:`_train`)
         "seed_everything": plan.seed,
@@ -389,19 +389,17 @@ def trainer_settings(plan: StagePlan, batches_per_epoch: int) -> dict[str, Any]:
 EMA_CALLBACK = "lightning.pytorch.callbacks.EMAWeightAveraging"
 
 
-def weight_averaging(trainer_cfg: TrainerConfig) -> list[dict[str, Any]]:
-    """``trainer.ema_decay``'s callback as a LightningCLI ``class_path`` entry (none when
+def weight_averaging(trainer_cfg: TrainerConfig) -> dict[str, Any] | None:
+    """``trainer.ema_decay``'s callback as a LightningCLI ``class_path`` entry (None when
     off): what `d2t2 run` trains with and ``fit.yaml`` names. ``use_buffers`` False: the
     buffers are the stage's normalisation statistics, fixed in ``setup``, which torch then
     copies instead of averaging."""
     if trainer_cfg.ema_decay is None:
-        return []
-    return [
-        {
-            "class_path": EMA_CALLBACK,
-            "init_args": {"decay": float(trainer_cfg.ema_decay), "use_buffers": False},
-        }
-    ]
+        return None
+    return {
+        "class_path": EMA_CALLBACK,
+        "init_args": {"decay": float(trainer_cfg.ema_decay), "use_buffers": False},
+    }
 
 
 def build_trainer(
@@ -422,9 +420,11 @@ def build_trainer(
         every_n_train_steps=max(1, trainer_steps // 4),
         save_top_k=0,
     )
-    # the average first: a rung evaluation after a step sees the average of that step
-    averaging = [EMAWeightAveraging(**spec["init_args"]) for spec in weight_averaging(trainer_cfg)]
-    all_callbacks = [checkpoints, ExactResume(directory / "checkpoints"), *averaging, *callbacks]
+    all_callbacks = [checkpoints, ExactResume(directory / "checkpoints")]
+    if (averaging := weight_averaging(trainer_cfg)) is not None:
+        # before the caller's: a rung evaluation after a step sees the average of that step
+        all_callbacks.append(EMAWeightAveraging(**averaging["init_args"]))
+    all_callbacks += callbacks
     if progress:
         all_callbacks.append(progress_callback(name))
     return L.Trainer(
