@@ -38,12 +38,14 @@ evaluation:
   episodes: 100
   num_envs: 10
 actor:
-  # issue 31: ours' proposals lie within 0.03 nats of the Gaussian head's mode (a quarter of a
-  # std; the default 0.5 is one std). With the averaged policies above, the picks further out
-  # are where the critic, which underprices d_mark 50's crashes, crashed one seed in 14% of its
-  # episodes there; within 0.03 every seed crashes as often as BC, at each d_mark and on
-  # held-out seeds (docs/methods.md, "The proposals' floor with averaged policies")
-  proposal_floor: 0.03
+  # issue 31: ours' proposals lie within 0.06 nats of the Gaussian head's mode (a third of a
+  # std; the default 0.5 is one std). With the averaged policies above, the critic's picks
+  # further out are where it exploits its underpricing of d_mark 50's crashes (one held-out
+  # seed crashed in 14% of its episodes at 0.5, BC in 3%); nearer the mean they cannot correct
+  # a policy whose mean drives too close (a held-out d_mark-40 seed: 6% at 0.03, 0% at 0.5).
+  # 0.06 lost the fewest episodes to either on 10 seeds (docs/methods.md, "The proposals'
+  # floor with averaged policies")
+  proposal_floor: 0.06
 registered_model_name: tailgate-${method}
 # `size=paper`: the sizes before issue 28 (64 wide, 3000 steps of batches of 64; the policy with
 # the appendix's best 4 layers and 8 heads, Tables 6-7), several times the training of the default

@@ -218,7 +218,7 @@ class ActorConfig:
     place. 0.5 from the screen of docs/methods.md ("Continuous actions: propose, then pick"):
     level with 1-2 on Tailgate, where the critic's pick is what keeps the car off the lead, and
     3 points below the mean alone on PointMaze, where picks further out are exploited (smaller
-    floors lose less there and more on Tailgate). Tailgate's experiment sets 0.03 since its
+    floors lose less there and more on Tailgate). Tailgate's experiment sets 0.06 since its
     policies end averaged (issue 31; docs/methods.md, "The proposals' floor with averaged
     policies"): with those, picks further out crash more than BC at d_mark 50;
     ``value_actor_floor``: continuous actions with the Gaussian head, the value stage's own
