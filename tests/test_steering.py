@@ -288,9 +288,10 @@ def test_advantage_weighted_policy_weights_each_step_by_its_standardised_advanta
     torch.testing.assert_close(weighted, plain * 7.0)
 
 
-def test_tailgate_ours_has_no_settings_of_its_own_and_a_method_without_a_critic_cannot_weight():
+def test_tailgate_ours_has_no_stage_settings_and_a_method_without_a_critic_cannot_weight():
     """issue 31: ours on Tailgate reads IQL's critic and proposes from a Gaussian head (the
-    policy stage's rule for the steering actor on continuous actions); no per-d_mark setting."""
+    policy stage's rule for the steering actor on continuous actions); no per-d_mark setting,
+    and its one actor setting is no stage's (the test below)."""
     iql = load_experiment("tailgate-iql").stages["value"].params
     for method in ("d2t2-steer-n", "d2t2-steer"):
         cfg = load_experiment(f"tailgate-{method}")

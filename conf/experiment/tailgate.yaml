@@ -42,9 +42,9 @@ actor:
   # std; the default 0.5 is one std). With the averaged policies above, the critic's picks
   # further out are where it exploits its underpricing of d_mark 50's crashes (one held-out
   # seed crashed in 14% of its episodes at 0.5, BC in 3%); nearer the mean they cannot correct
-  # a policy whose mean drives too close (a held-out d_mark-40 seed: 6% at 0.03, 0% at 0.5).
-  # 0.06 lost the fewest episodes to either on 10 seeds (docs/methods.md, "The proposals'
-  # floor with averaged policies")
+  # a policy whose mean drives too close (a held-out d_mark-40 seed: 6% at 0.03, 1% at 0.06,
+  # 0% at 0.5). Of the floors screened, 0.06 lost the fewest episodes to either on 10 seeds
+  # (docs/methods.md, "The proposals' floor with averaged policies")
   proposal_floor: 0.06
 registered_model_name: tailgate-${method}
 # `size=paper`: the sizes before issue 28 (64 wide, 3000 steps of batches of 64; the policy with
