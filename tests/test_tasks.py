@@ -4,8 +4,10 @@ drives outcomes, optimum and plots, and evaluation/ and pipeline/ name no task t
 from __future__ import annotations
 
 import ast
+import importlib.util
 import io
 import re
+import tempfile
 import tokenize
 from pathlib import Path
 
@@ -15,7 +17,7 @@ import pytest
 
 import d2t2  # noqa: F401  (registers the d2t2/ environments)
 from d2t2.envs import FROZENLAKE_ID, GAMBLING_ID, TAILGATE_ID
-from d2t2.envs.make import make_env_fn
+from d2t2.envs.make import make_env, make_env_fn
 from d2t2.envs.outcomes import episode_outcome, outcome_rates
 from d2t2.envs.tasks import TASKS, task_of
 from d2t2.errors import ConfigError
@@ -75,6 +77,22 @@ def test_make_env_fn_refuses_unknown_ids_and_bad_kwargs_now():
     env = make_env_fn(FROZENLAKE_ID, {}, 7)()
     assert env.spec.max_episode_steps == 7
     env.close()
+
+
+def test_maze_envs_leave_no_scratch_model_file_in_the_temp_folder(tmp_path, monkeypatch):
+    # gymnasium-robotics writes one ant_maze<time>.xml per maze env and never deletes it
+    if importlib.util.find_spec("gymnasium_robotics") is None:
+        pytest.skip("needs gymnasium-robotics")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    kept = tmp_path / "mine.xml"
+    kept.write_text("<mujoco/>")
+    envs = [make_env("PointMaze_UMaze-v3"), make_env_fn("PointMaze_UMaze-v3", {}, 5)()]
+    for env in envs:
+        assert env.unwrapped.tmp_xml_file_path.startswith(str(tmp_path))  # it was written there
+        env.reset(seed=0)
+        env.step(env.action_space.sample())  # the model was read before the file went
+        env.close()
+    assert [p.name for p in tmp_path.iterdir()] == ["mine.xml"]
 
 
 def _named_tasks(text: str) -> list[tuple[int, str]]:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+import tempfile
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -45,12 +47,28 @@ def ensure_registered(env_id: str) -> None:
         )
 
 
-def make_env(env_id: str, **kwargs: Any) -> gym.Env:
-    """``gym.make(env_id, **kwargs)`` after :func:`ensure_registered`, warnings silenced."""
-    ensure_registered(env_id)
+def _made(env_id: str, **kwargs: Any) -> gym.Env:
+    """``gym.make`` with warnings silenced, then the maze's scratch MJCF file removed.
+
+    gymnasium-robotics (1.4.2, the newest release) writes every maze env's model to a new
+    ``ant_maze<time>.xml`` in the temp folder and never deletes it: one file per env made, thousands
+    per benchmark. MuJoCo has read it by the time ``gym.make`` returns, so it goes now (upstream
+    deletes it on ``close()`` since Farama-Foundation/Gymnasium-Robotics#308, not yet released).
+    """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return gym.make(env_id, **kwargs)
+        env = gym.make(env_id, **kwargs)
+    scratch = getattr(env.unwrapped, "tmp_xml_file_path", None)
+    if isinstance(scratch, str) and os.path.dirname(scratch) == tempfile.gettempdir():
+        with contextlib.suppress(OSError):
+            os.remove(scratch)
+    return env
+
+
+def make_env(env_id: str, **kwargs: Any) -> gym.Env:
+    """``gym.make(env_id, **kwargs)`` after :func:`ensure_registered`, made by :func:`_made`."""
+    ensure_registered(env_id)
+    return _made(env_id, **kwargs)
 
 
 def _short(value: Any, limit: int = 300) -> str:
@@ -74,9 +92,7 @@ def make_env_fn(
     extra = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
 
     def make() -> gym.Env:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return gym.make(env_id, **kwargs, **extra)
+        return _made(env_id, **kwargs, **extra)
 
     try:
         make().close()
