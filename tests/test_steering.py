@@ -302,18 +302,20 @@ def test_tailgate_ours_has_no_stage_settings_and_a_method_without_a_critic_canno
         load_experiment("tailgate-bc", {"stages.policy.params.weighting": "advantage"})
 
 
-def test_ours_per_task_actor_settings_are_tailgates_floor_only_and_no_stages_params():
+def test_ours_per_task_actor_settings_are_tailgates_floor_pointmazes_iql_action_and_no_stages():
     """issue 30: the critics' agreement replaced FrozenLake's q_margin 0.01 and
     action_min_prob 0 (docs/methods.md); every task's ours acts with the defaults (issue 31:
     the band half the five critics' spread) but Tailgate's, whose proposals lie within 0.06
-    nats of the head's mode (docs/methods.md, "The proposals' floor with averaged policies")."""
+    nats of the head's mode (docs/methods.md, "The proposals' floor with averaged policies"),
+    and PointMaze's, whose proposals include IQL's action pulled onto two std (docs/methods.md,
+    "IQL's action among PointMaze's proposals")."""
     assert ActorConfig() == ActorConfig(action_min_prob=0.0, q_margin=0.0, twin_margin=0.5)
     for task in ("frozenlake", "gambling", "pointmaze", "tailgate"):
         for method in ("d2t2-steer-n", "d2t2-steer"):
             cfg = load_experiment(f"{task}-{method}")
             assert cfg.stages["guidance"].params["head"] == "codebook"
-            floor = 0.06 if task == "tailgate" else ActorConfig().proposal_floor
-            assert cfg.actor == ActorConfig(proposal_floor=floor)
+            own = {"tailgate": {"proposal_floor": 0.06}, "pointmaze": {"value_actor_floor": 2.0}}
+            assert cfg.actor == ActorConfig(**own.get(task, {}))
     # the actor's settings are no stage's parameters: g_zeta's cache key does not hold them
     assert "q_margin" not in load_experiment("frozenlake-d2t2-steer-n").stages["guidance"].params
     with pytest.raises(ConfigError, match=r"actor\.q_margin: must be >= 0"):

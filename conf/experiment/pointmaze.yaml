@@ -31,6 +31,13 @@ stages:
 evaluation:
   episodes: 50
   num_envs: 10
+actor:
+  # issue 31: IQL's own action (the value stage's actor) joins ours' proposals, pulled in onto
+  # two std of the Gaussian head's mode. Ours' policy alone was ~1 point below IQL's actor on
+  # umaze (below IQL less one s.e. on held-out seeds and, with the VAE, on the table's); IQL's
+  # action unpulled crashes Tailgate's d_mark 50, so Tailgate leaves it out (docs/methods.md,
+  # "IQL's action among PointMaze's proposals")
+  value_actor_floor: 2
 registered_model_name: pointmaze-${method}
 # `size=paper`: the sizes before issue 28 (DT's shape: 64 wide, 3 layers, 4 heads, dropout 0.1,
 # 3000 steps of batches of 64)

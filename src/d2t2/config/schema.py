@@ -224,11 +224,11 @@ class ActorConfig:
     ``value_actor_floor``: continuous actions with the Gaussian head, the value stage's own
     actor's action (IQL's) joins each candidate code's proposals, pulled in onto at most this
     many nats below the head's mode (2: two standard deviations); 0, the default, leaves it
-    out, and so does ``proposals`` 0 (the mean only). Screened only, not in the tables
-    (docs/methods.md, "Which codes are candidates"): at 2 ours met issue 31's umaze target
-    (IQL less one s.e.), on held-out seeds too, and Tailgate d_mark 50 crashed 0.8-2.0 points
-    more at the policy budgets screened (500, 2000, 3000); IQL's action unpulled crashes twice
-    as often there."""
+    out, and so does ``proposals`` 0 (the mean only). PointMaze's experiment sets 2 (issue 31;
+    docs/methods.md, "IQL's action among PointMaze's proposals"): there ours was ~1 point below
+    IQL's actor on umaze without it. Tailgate leaves it out: at 2 its d_mark 50 crashed 0.8-2.0
+    points more at the policy budgets screened (500, 2000, 3000), and IQL's action unpulled
+    crashes twice as often there."""
 
     select: str = "q"
     min_prob: float = 0.2
