@@ -310,11 +310,11 @@ def test_ours_per_task_actor_settings_are_tailgates_floor_pointmazes_iql_action_
     and PointMaze's, whose proposals include IQL's action pulled onto two std (docs/methods.md,
     "IQL's action among PointMaze's proposals")."""
     assert ActorConfig() == ActorConfig(action_min_prob=0.0, q_margin=0.0, twin_margin=0.5)
+    own = {"tailgate": {"proposal_floor": 0.06}, "pointmaze": {"value_actor_floor": 2.0}}
     for task in ("frozenlake", "gambling", "pointmaze", "tailgate"):
         for method in ("d2t2-steer-n", "d2t2-steer"):
             cfg = load_experiment(f"{task}-{method}")
             assert cfg.stages["guidance"].params["head"] == "codebook"
-            own = {"tailgate": {"proposal_floor": 0.06}, "pointmaze": {"value_actor_floor": 2.0}}
             assert cfg.actor == ActorConfig(**own.get(task, {}))
     # the actor's settings are no stage's parameters: g_zeta's cache key does not hold them
     assert "q_margin" not in load_experiment("frozenlake-d2t2-steer-n").stages["guidance"].params

@@ -51,9 +51,10 @@ def _made(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make`` with warnings silenced, then the maze's scratch MJCF file removed.
 
     gymnasium-robotics (1.4.2, the newest release) writes every maze env's model to a new
-    ``ant_maze<time>.xml`` in the temp folder and never deletes it: one file per env made, thousands
-    per benchmark. MuJoCo has read it by the time ``gym.make`` returns, so it goes now (upstream
-    deletes it on ``close()`` since Farama-Foundation/Gymnasium-Robotics#308, not yet released).
+    ``ant_maze<time>.xml`` in the temp folder and never deletes it: one file per env made,
+    thousands per benchmark. MuJoCo has read it by the time ``gym.make`` returns, so it goes now
+    (upstream deletes it on ``close()`` since Farama-Foundation/Gymnasium-Robotics#308, not yet
+    released).
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
